@@ -1,0 +1,240 @@
+"""Typed, validated configuration for every algorithm in the core.
+
+Each config is a frozen dataclass with a docstring under every field. `__post_init__` validates, so a
+bad value fails when the config is built, before any compute, with a message naming the field.
+`to_dict` / `from_dict` round-trip through plain JSON-able dicts (nested configs included).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from .errors import CombouError
+
+
+class ConfigError(CombouError):
+    """A configuration value is out of range or of the wrong kind."""
+
+
+def _require(ok: bool, name: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{name}: {message}")
+
+
+def _positive(obj: Any, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        _require(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0, f"{type(obj).__name__}.{n}",
+                 f"must be > 0, got {v!r}")
+
+
+def _non_negative(obj: Any, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        _require(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0,
+                 f"{type(obj).__name__}.{n}", f"must be >= 0, got {v!r}")
+
+
+def _fraction(obj: Any, *names: str, open_low: bool = False) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (0 < v <= 1 if open_low else 0 <= v <= 1)
+        _require(ok, f"{type(obj).__name__}.{n}", f"must be in {'(0, 1]' if open_low else '[0, 1]'}, got {v!r}")
+
+
+class ConfigBase:
+    """Dict round-trip for nested frozen dataclasses."""
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            v = getattr(self, f.name)
+            out[f.name] = v.to_dict() if isinstance(v, ConfigBase) else (list(v) if isinstance(v, tuple) else v)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]):
+        hints = typing.get_type_hints(cls)
+        names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        unknown = set(data) - names
+        if unknown:
+            raise ConfigError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
+        kwargs: dict[str, Any] = {}
+        for name, value in data.items():
+            hint = hints[name]
+            if isinstance(hint, type) and issubclass(hint, ConfigBase):
+                if not isinstance(value, dict):
+                    raise ConfigError(f"{cls.__name__}.{name}: expected a table, got {value!r}")
+                value = hint.from_dict(value)
+            elif isinstance(value, list):
+                value = tuple(value)
+            kwargs[name] = value
+        return cls(**kwargs)
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)  # type: ignore[type-var]
+
+
+@dataclass(frozen=True)
+class SACConfig(ConfigBase):
+    actor_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of the tanh-Gaussian actor."""
+    critic_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of each of the twin critics."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log(alpha) when `auto_alpha` is on."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Polyak rate of the target critics."""
+    init_alpha: float = 1.0
+    """Initial entropy temperature."""
+    auto_alpha: bool = True
+    """Tune alpha to hold the policy entropy at `target_entropy` (default −|A|)."""
+    target_entropy: Optional[float] = None
+    """Target entropy; None means −|A|."""
+    deterministic_backup: bool = False
+    """Leave the entropy term out of the TD target (OfflineRL-Kit's COMBO does)."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    num_critics: int = 2
+    """Critics in the ensemble; the TD target takes their minimum."""
+
+    def __post_init__(self):
+        _positive(self, "actor_lr", "critic_lr", "alpha_lr", "init_alpha", "batch_size", "num_critics")
+        _fraction(self, "gamma", "tau")
+        for n in ("actor_hidden", "critic_hidden"):
+            v = getattr(self, n)
+            _require(len(v) > 0 and all(isinstance(h, int) and h > 0 for h in v), f"SACConfig.{n}",
+                     f"must be a non-empty list of positive ints, got {v!r}")
+
+
+@dataclass(frozen=True)
+class EnsembleConfig(ConfigBase):
+    """A probabilistic MLP ensemble (the dynamics model P and the reward model R)."""
+
+    ensemble_size: int = 7
+    """Members trained, each on its own bootstrap of the data."""
+    elites: int = 5
+    """Members with the lowest holdout error used for prediction."""
+    hidden: tuple[int, ...] = (200, 200, 200, 200)
+    """Hidden layer widths (Swish activations)."""
+    weight_decay: tuple[float, ...] = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
+    """L2 decay per layer (one per hidden layer plus the output layer)."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    batch_size: int = 256
+    """Minibatch per member."""
+    holdout_fraction: float = 0.2
+    """Share of each data source held out for early stopping and elite selection ..."""
+    max_holdout: int = 1000
+    """... capped at this many transitions per source."""
+    max_epochs: int = 200
+    """Hard cap on training epochs."""
+    patience: int = 5
+    """Stop after this many epochs in which no member improves its holdout loss by > `improvement`."""
+    improvement: float = 0.01
+    """Relative holdout improvement that counts as progress."""
+    labeled_fraction: Optional[float] = 0.5
+    """When training on L∪U: share of every batch drawn from L (L is upsampled). None: proportional."""
+    epoch_size: Optional[int] = None
+    """Samples per member per epoch; None: the training-set size."""
+    logvar_loss_coef: float = 0.01
+    """Weight of (Σ max_logvar − Σ min_logvar) in the loss (keeps the soft bounds tight)."""
+
+    def __post_init__(self):
+        _positive(self, "ensemble_size", "elites", "lr", "batch_size", "max_holdout", "max_epochs", "patience")
+        _non_negative(self, "improvement", "logvar_loss_coef")
+        _require(self.elites <= self.ensemble_size, "EnsembleConfig.elites",
+                 f"must be <= ensemble_size ({self.ensemble_size}), got {self.elites}")
+        _require(0 < self.holdout_fraction < 1, "EnsembleConfig.holdout_fraction",
+                 f"must be in (0, 1), got {self.holdout_fraction!r}")
+        _require(len(self.weight_decay) == len(self.hidden) + 1, "EnsembleConfig.weight_decay",
+                 f"needs {len(self.hidden) + 1} values (hidden layers + output), got {len(self.weight_decay)}")
+        _require(all(w >= 0 for w in self.weight_decay), "EnsembleConfig.weight_decay", "must be >= 0")
+        if self.labeled_fraction is not None:
+            _require(0 < self.labeled_fraction < 1, "EnsembleConfig.labeled_fraction",
+                     f"must be in (0, 1) or null, got {self.labeled_fraction!r}")
+        if self.epoch_size is not None:
+            _positive(self, "epoch_size")
+
+
+@dataclass(frozen=True)
+class RolloutConfig(ConfigBase):
+    start_states: int = 50_000
+    """Real states branched from per rollout round."""
+    horizon: int = 5
+    """Model steps per branch."""
+    every: int = 1000
+    """Gradient steps between rollout rounds."""
+    retain: int = 5
+    """Rounds the model buffer keeps (capacity = start_states · horizon · retain)."""
+
+    def __post_init__(self):
+        _positive(self, "start_states", "horizon", "every", "retain")
+
+
+@dataclass(frozen=True)
+class ComboConfig(ConfigBase):
+    sac: SACConfig = field(default_factory=lambda: SACConfig(
+        actor_hidden=(256, 256, 256), critic_hidden=(256, 256, 256), actor_lr=1e-4, critic_lr=3e-4,
+        alpha_lr=1e-4, deterministic_backup=True))
+    """Actor-critic settings (OfflineRL-Kit's COMBO defaults)."""
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    """Model rollouts."""
+    cql_weight: float = 5.0
+    """Weight of the conservative term."""
+    temperature: float = 1.0
+    """Temperature of the push-down logsumexp."""
+    num_repeat: int = 10
+    """Actions of each kind (uniform, π(s), π(s')) per push-down state: the logsumexp runs over 3×this."""
+    epochs: int = 1000
+    """Training epochs."""
+    steps_per_epoch: int = 1000
+    """Gradient steps per epoch."""
+    eval_episodes: int = 10
+    """Evaluation episodes after each epoch (0 disables evaluation)."""
+    eval_every: int = 1
+    """Evaluate every this many epochs (and always after the last)."""
+    actor_lr_cosine: bool = True
+    """Cosine-anneal the actor learning rate over training."""
+    checkpoint_every: int = 10
+    """Epochs between checkpoints (when a checkpoint path is given)."""
+    max_abs_q: float = 1e6
+    """Divergence guard: |Q| above this (or any non-finite value) stops training."""
+
+    def __post_init__(self):
+        _non_negative(self, "cql_weight", "eval_episodes")
+        _positive(self, "temperature", "num_repeat", "epochs", "steps_per_epoch", "eval_every",
+                  "checkpoint_every", "max_abs_q")
+
+
+@dataclass(frozen=True)
+class OnlineSACConfig(ConfigBase):
+    """Online SAC, used to train the expert policies that produce labeled data."""
+
+    sac: SACConfig = field(default_factory=SACConfig)
+    """Actor-critic settings."""
+    total_steps: int = 300_000
+    """Environment steps."""
+    start_steps: int = 5_000
+    """Uniform-random steps before learning starts."""
+    buffer_size: int = 1_000_000
+    """Replay capacity."""
+    eval_every: int = 10_000
+    """Env steps between evaluations."""
+    eval_episodes: int = 5
+    """Episodes per evaluation."""
+    checkpoint_every: int = 10_000
+    """Env steps between checkpoints (taken at the next episode end, so a resume is exact)."""
+
+    def __post_init__(self):
+        _positive(self, "total_steps", "buffer_size", "eval_every", "eval_episodes", "checkpoint_every")
+        _non_negative(self, "start_steps")

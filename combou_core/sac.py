@@ -1,0 +1,104 @@
+"""Soft actor-critic: tanh-Gaussian actor, twin critics as one batched ensemble, target critics,
+automatic entropy tuning and an optional deterministic backup. COMBO extends the critic loss.
+
+`update` returns detached metric tensors and never calls `.item()`: the caller syncs once per epoch,
+so the hot loop has no host-device synchronisation.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Callable, NamedTuple, Optional, Sequence
+
+import torch
+from torch import nn
+
+from .config import SACConfig
+from .nets import CriticEnsemble, TanhGaussianActor, soft_update
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor
+    act: torch.Tensor
+    rew: torch.Tensor  # (B,)
+    next_obs: torch.Tensor
+    done: torch.Tensor  # (B,) float, 1 where the transition terminated (not truncated)
+
+
+class SAC(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, action_low: Sequence[float], action_high: Sequence[float],
+                 cfg: SACConfig, device: str | torch.device = "cpu"):
+        super().__init__()
+        self.cfg = cfg
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.actor = TanhGaussianActor(obs_dim, act_dim, cfg.actor_hidden, action_low, action_high)
+        self.critic = CriticEnsemble(obs_dim, act_dim, cfg.critic_hidden, cfg.num_critics)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.tensor(float(cfg.init_alpha)).log())
+        self.target_entropy = float(cfg.target_entropy if cfg.target_entropy is not None else -act_dim)
+        self.to(device)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.exp().detach()
+
+    def td_target(self, batch: Batch) -> torch.Tensor:
+        with torch.no_grad():
+            next_act, next_logp = self.actor(batch.next_obs)
+            q_next = self.critic_target(batch.next_obs, next_act).min(0).values
+            if not self.cfg.deterministic_backup:
+                q_next = q_next - self.alpha * next_logp
+            return batch.rew + self.cfg.gamma * (1.0 - batch.done) * q_next
+
+    def update(
+        self,
+        batch: Batch,
+        extra_critic_loss: Optional[Callable[[], tuple[torch.Tensor, dict[str, torch.Tensor]]]] = None,
+    ) -> dict[str, torch.Tensor]:
+        """One gradient step on critics, actor and alpha. Returns detached metric tensors."""
+        target = self.td_target(batch)
+        q = self.critic(batch.obs, batch.act)  # (E, B)
+        td_loss = (q - target.unsqueeze(0)).pow(2).mean(1).sum()
+        critic_loss = td_loss
+        metrics: dict[str, torch.Tensor] = {}
+        if extra_critic_loss is not None:
+            extra, extra_metrics = extra_critic_loss()
+            critic_loss = critic_loss + extra
+            metrics.update(extra_metrics)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        # Actor: gradients flow through Q into the actions only; `inputs=` keeps the critic's weight
+        # gradients from being computed at all.
+        act_pi, logp = self.actor(batch.obs)
+        q_pi = self.critic(batch.obs, act_pi).min(0).values
+        actor_loss = (self.alpha * logp - q_pi).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward(inputs=list(self.actor.parameters()))
+        self.actor_opt.step()
+
+        if self.cfg.auto_alpha:
+            alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
+
+        soft_update(self.critic_target, self.critic, self.cfg.tau)
+        metrics.update({
+            "loss/critic": critic_loss.detach(), "loss/td": td_loss.detach(), "loss/actor": actor_loss.detach(),
+            "q/data": q.detach().mean(), "alpha": self.alpha, "entropy": -logp.detach().mean(),
+        })
+        return metrics
+
+    def optim_state(self) -> dict:
+        return {"actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+                "alpha_opt": self.alpha_opt.state_dict()}
+
+    def load_optim_state(self, state: dict) -> None:
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.alpha_opt.load_state_dict(state["alpha_opt"])
