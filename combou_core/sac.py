@@ -56,7 +56,7 @@ class SAC(nn.Module):
     def update(
         self,
         batch: Batch,
-        extra_critic_loss: Optional[Callable[[], tuple[torch.Tensor, dict[str, torch.Tensor]]]] = None,
+        extra_critic_loss: Optional[Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, torch.Tensor]]]] = None,
     ) -> dict[str, torch.Tensor]:
         """One gradient step on critics, actor and alpha. Returns detached metric tensors."""
         target = self.td_target(batch)
@@ -65,7 +65,7 @@ class SAC(nn.Module):
         critic_loss = td_loss
         metrics: dict[str, torch.Tensor] = {}
         if extra_critic_loss is not None:
-            extra, extra_metrics = extra_critic_loss()
+            extra, extra_metrics = extra_critic_loss(q)  # gets Q(s, a) of the batch: no second forward
             critic_loss = critic_loss + extra
             metrics.update(extra_metrics)
         self.critic_opt.zero_grad(set_to_none=True)

@@ -1,0 +1,200 @@
+"""COMBO: SAC whose critic is pushed down at model-generated (s, a) and up at real (s, a).
+
+Conservative term, per critic (OfflineRL-Kit's form, with its reshape bug fixed):
+    cql_weight · ( T·logsumexp_{3R values}(Q(s, a_k)/T − log-density correction) over push-down states
+                   − mean Q(s, a) over push-up pairs )
+with, per push-down state s (next state s'), R uniform actions (− log uniform density), R actions from
+π(·|s) (− log π) and R actions from π(·|s') evaluated at Q(s, ·) (− log π). All 3R samples of all
+critics go through the critic ensemble in one forward pass; the sampled actions are detached (the
+conservative term trains the critics only).
+
+Which data feeds the TD batch, the push-down and push-up sets, and the rollout starts is the variant's
+routing (`variants.py`): the trainer only reads the table.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator, Optional
+
+import torch
+
+from .buffers import TransitionBuffer
+from .checkpoint import DivergenceError, atomic_save, check_finite, rng_state, safe_load, set_rng_state
+from .config import ComboConfig
+from .dynamics import ProbabilisticEnsemble
+from .envs import TerminationFn
+from .evaluation import evaluate
+from .rollout import rollout
+from .sac import SAC, Batch
+from .variants import VariantSpec
+
+
+@dataclass
+class ComboData:
+    """Everything COMBO trains from. `unlabeled` carries the rewards the variant assigns to U."""
+
+    labeled: TransitionBuffer
+    unlabeled: Optional[TransitionBuffer]
+    dynamics: ProbabilisticEnsemble
+    reward_model: ProbabilisticEnsemble
+    terminated: TerminationFn
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+
+
+def batch_counts(fractions: dict[str, float], batch_size: int) -> dict[str, int]:
+    """Integer rows per source that sum to `batch_size` (largest remainder)."""
+    raw = {k: v * batch_size for k, v in fractions.items()}
+    counts = {k: int(math.floor(v)) for k, v in raw.items()}
+    for k in sorted(raw, key=lambda k: raw[k] - counts[k], reverse=True)[: batch_size - sum(counts.values())]:
+        counts[k] += 1
+    return counts
+
+
+class ComboTrainer:
+    def __init__(self, data: ComboData, cfg: ComboConfig, variant: VariantSpec, env_id: Optional[str],
+                 seed: int = 0, device: str | torch.device = "cpu", checkpoint: Optional[str | Path] = None,
+                 eval_refs: Optional[tuple[float, float]] = None):
+        self.data, self.cfg, self.variant, self.env_id, self.seed = data, cfg, variant, env_id, seed
+        self.eval_refs = eval_refs
+        self.device = torch.device(device)
+        self.checkpoint = Path(checkpoint) if checkpoint else None
+        L = data.labeled
+        if "U" in variant.batch_fractions or "U" in variant.rollout_starts:
+            if data.unlabeled is None:
+                raise ValueError(f"variant {variant.name} needs unlabeled data")
+        torch.manual_seed(seed)
+        self.agent = SAC(L.obs_dim, L.act_dim, data.action_low, data.action_high, cfg.sac, self.device)
+        self.counts = batch_counts(variant.batch_fractions, cfg.sac.batch_size)
+        r = cfg.rollout
+        self.model_buffer = TransitionBuffer(r.start_states * r.horizon * r.retain, L.obs_dim, L.act_dim, self.device)
+        starts = [data.labeled if s == "L" else data.unlabeled for s in variant.rollout_starts]
+        self.start_obs = torch.cat([b.obs[: b.size] for b in starts])  # type: ignore[union-attr]
+        self.sched = (torch.optim.lr_scheduler.CosineAnnealingLR(self.agent.actor_opt, cfg.epochs)
+                      if cfg.actor_lr_cosine else None)
+        self.low = torch.tensor(data.action_low, device=self.device)
+        self.high = torch.tensor(data.action_high, device=self.device)
+        # Log-density of the uniform proposal over the action box.
+        self.log_uniform_density = -torch.log(self.high - self.low).sum()
+        self.epoch = 0
+        self.step = 0
+        self.history: list[dict[str, float]] = []
+        self.resumed_from: Optional[int] = None
+        if self.checkpoint and self.checkpoint.exists():
+            self._load(safe_load(self.checkpoint, map_location=self.device))
+
+    # --- the batch and the conservative term ------------------------------------------------------
+    def sample_batch(self) -> tuple[Batch, dict[str, slice]]:
+        """A critic minibatch assembled source by source, and each source's row slice in it."""
+        parts, slices, start = [], {}, 0
+        buffers = {"L": self.data.labeled, "U": self.data.unlabeled, "model": self.model_buffer}
+        for src, n in self.counts.items():
+            parts.append(buffers[src].sample(n))  # type: ignore[union-attr]
+            slices[src] = slice(start, start + n)
+            start += n
+        return Batch(*(torch.cat(p) for p in zip(*parts))), slices
+
+    def conservative_loss(self, batch: Batch, slices: dict[str, slice], q: torch.Tensor):
+        cfg, v = self.cfg, self.variant
+        R = cfg.num_repeat
+        obs = torch.cat([batch.obs[slices[s]] for s in v.push_down])
+        next_obs = torch.cat([batch.next_obs[slices[s]] for s in v.push_down])
+        n = obs.shape[0]
+        with torch.no_grad():
+            obs_rep = obs.repeat_interleave(R, 0)
+            # π(·|s) and π(·|s') samples in one actor pass.
+            acts, logps = self.agent.actor(torch.cat([obs_rep, next_obs.repeat_interleave(R, 0)]))
+            rand = self.low + (self.high - self.low) * torch.rand(n * R, self.low.shape[0], device=self.device)
+            all_act = torch.cat([rand, acts])  # [uniform | π(s) | π(s')], each n·R rows
+            correction = torch.cat([self.log_uniform_density.expand(n * R), logps])
+        q_all = self.agent.critic(obs_rep.repeat(3, 1), all_act)  # (E, 3·n·R)
+        E = q_all.shape[0]
+        values = (q_all - correction).view(E, 3, n, R).permute(0, 2, 1, 3).reshape(E, n, 3 * R)
+        assert values.shape == (E, n, 3 * R), values.shape  # the logsumexp runs over 3R values per state
+        t = cfg.temperature
+        push_down = (t * torch.logsumexp(values / t, dim=-1)).mean(-1)  # (E,)
+        push_up = torch.cat([q[:, slices[s]] for s in v.push_up], dim=1).mean(-1)  # (E,)
+        loss = cfg.cql_weight * (push_down - push_up).sum()
+        return loss, {"loss/conservative": loss.detach(), "q/ood": q_all.detach().mean(),
+                      "q/push_down": push_down.detach().mean(), "q/push_up": push_up.detach().mean()}
+
+    def train_step(self) -> dict[str, torch.Tensor]:
+        batch, slices = self.sample_batch()
+        return self.agent.update(batch, lambda q: self.conservative_loss(batch, slices, q))
+
+    def do_rollout(self) -> dict[str, float]:
+        r = self.cfg.rollout
+        idx = torch.randint(self.start_obs.shape[0], (r.start_states,), device=self.device)
+        out, stats = rollout(self.start_obs[idx], self.agent.actor, self.data.dynamics, self.data.reward_model,
+                             self.data.terminated, r.horizon)
+        self.model_buffer.add(*out)
+        return stats
+
+    # --- checkpoints -------------------------------------------------------------------------------
+    def _save(self) -> None:
+        assert self.checkpoint is not None
+        atomic_save({"agent": self.agent.state_dict(), "optim": self.agent.optim_state(),
+                     "sched": self.sched.state_dict() if self.sched else {}, "model_buffer": self.model_buffer.state_dict(),
+                     "epoch": self.epoch, "step": self.step, "rng": rng_state(),
+                     "history": json.dumps(self.history)}, self.checkpoint)
+
+    def _load(self, st: dict) -> None:
+        self.agent.load_state_dict(st["agent"])
+        self.agent.load_optim_state(st["optim"])
+        if self.sched:
+            self.sched.load_state_dict(st["sched"])
+        self.model_buffer.load_state_dict(st["model_buffer"])
+        self.epoch, self.step = int(st["epoch"]), int(st["step"])
+        self.history = json.loads(st["history"])
+        set_rng_state(st["rng"])
+        self.resumed_from = self.epoch
+
+    # --- the loop ----------------------------------------------------------------------------------
+    def run(self, progress: Optional[Callable[[int, int], None]] = None) -> Iterator[dict[str, float]]:
+        """Train to `cfg.epochs`, yielding one metrics dict per epoch (key `epoch`, 1-based)."""
+        cfg = self.cfg
+        every = cfg.rollout.every
+        while self.epoch < cfg.epochs:
+            t0 = time.time()
+            acc: dict[str, torch.Tensor] = {}
+            roll: dict[str, float] = {}
+            for _ in range(cfg.steps_per_epoch):
+                if self.step % every == 0:
+                    roll = self.do_rollout()
+                for k, val in self.train_step().items():
+                    acc[k] = acc[k] + val if k in acc else val
+                self.step += 1
+            self.epoch += 1
+            if self.sched:
+                self.sched.step()
+            metrics = {k: float(v) / cfg.steps_per_epoch for k, v in acc.items()}  # one sync per epoch
+            self._guard(metrics)
+            metrics.update(roll)
+            metrics["time/epoch_s"] = time.time() - t0
+            if self.env_id and cfg.eval_episodes and (self.epoch % cfg.eval_every == 0 or self.epoch == cfg.epochs):
+                te = time.time()
+                metrics.update(evaluate(self.agent.actor, self.env_id, cfg.eval_episodes,
+                                        seed=self.seed * 100_000 + self.epoch * 100, refs=self.eval_refs))
+                metrics["time/eval_s"] = time.time() - te
+            metrics["epoch"] = self.epoch
+            self.history.append(metrics)
+            if self.checkpoint and (self.epoch % cfg.checkpoint_every == 0 or self.epoch == cfg.epochs):
+                self._save()
+            if progress:
+                progress(self.epoch, cfg.epochs)
+            yield metrics
+
+    def _guard(self, metrics: dict[str, float]) -> None:
+        check_finite("combo", self.epoch, metrics)
+        for k in ("q/data", "q/ood"):
+            if k in metrics and abs(metrics[k]) > self.cfg.max_abs_q:
+                raise DivergenceError(f"combo diverged at epoch {self.epoch}: {k} = {metrics[k]:.3g} "
+                                      f"exceeds max_abs_q = {self.cfg.max_abs_q:g}")
+        for name, p in self.agent.named_parameters():
+            if not bool(torch.isfinite(p).all()):
+                raise DivergenceError(f"combo diverged at epoch {self.epoch}: parameter {name} is not finite")
