@@ -78,6 +78,15 @@ class ArtifactStore:
         d.mkdir(parents=True, exist_ok=True)
         return d
 
+    def clear_scratch(self, stage: str, key: str) -> None:
+        shutil.rmtree(self.root / "scratch" / stage / key, ignore_errors=True)
+
+    def discard(self, stage: str, key: str) -> None:
+        """Remove an entry (e.g. `--force`): renamed away first, so readers never see it half-deleted."""
+        d = self.entry_dir(stage, key)
+        if d.exists():
+            self._discard(d)
+
     def lock_dir(self) -> Path:
         d = self.root / "locks"
         d.mkdir(parents=True, exist_ok=True)

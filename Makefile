@@ -1,0 +1,36 @@
+# One target per habit. `make demo` and `make test` do all set-up on a fresh machine.
+VENV    ?= .venv
+PY      := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed
+DEMO_HOME ?= $(CURDIR)/.combou
+
+.PHONY: install demo test bench lint clean
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# The CPU build of torch 2.13.0 (a bare `torch` requirement would pull a multi-GB CUDA build).
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e ".[test,dask]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+# The smoke grid (hopper, all five variants) on embedded Prefect + MLflow, then the report.
+demo: install
+	COMBOU_HOME=$(DEMO_HOME) OMP_NUM_THREADS=1 $(VENV)/bin/combou grid --envs hopper --variants all --seeds 0 --profile smoke --name demo
+	COMBOU_HOME=$(DEMO_HOME) $(VENV)/bin/combou report --name demo
+	@echo
+	@echo "Artifacts: $(DEMO_HOME)/artifacts   Report: $(DEMO_HOME)/reports/demo/report.md"
+	@echo "Browse the runs: COMBOU_HOME=$(DEMO_HOME) $(VENV)/bin/combou ui   (then open http://127.0.0.1:5000)"
+
+test: install
+	OMP_NUM_THREADS=1 $(VENV)/bin/pytest -q --durations=15
+
+bench: install
+	OMP_NUM_THREADS=1 $(PY) bench/combo_step.py
+	$(PY) bench/dynamics.py
+	$(PY) bench/memory.py
+
+clean:
+	rm -rf $(VENV) .combou

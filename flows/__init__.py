@@ -1,0 +1,26 @@
+"""Prefect flows and MLflow tracking over the pipeline's stages.
+
+Prefect reads its settings when first imported, so they are set here, before anything imports it:
+its home under COMBOU_HOME, no analytics (offline machines), and a generous ephemeral-server startup
+timeout (the first flow on a cold machine takes 15-25 s to start its API server).
+"""
+
+import os
+
+from pipeline.store import combou_home
+
+
+def configure_environment() -> None:
+    home = combou_home()
+    os.environ.setdefault("PREFECT_HOME", str(home / "prefect"))
+    # Prefect's ephemeral server cannot create its sqlite file in a missing directory.
+    os.makedirs(os.environ["PREFECT_HOME"], exist_ok=True)
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "300")
+    os.environ.setdefault("PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW", "ignore")
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")  # our own log says what each stage did
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # mlflow probes for git; none is needed
+
+
+configure_environment()

@@ -1,0 +1,140 @@
+"""MLflow tracking through an explicit `MlflowClient` (no fluent global state, so it is safe in
+threads and worker processes). One parent run per grid launch, one child run per (env, variant, seed)
+linked by an explicit parent run id.
+
+Logging is idempotent: `log_history` logs only epochs after the last one the run already holds, so a
+resumed stage, a cached stage and a live stage all end with each epoch logged exactly once.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Iterable, Optional
+
+from pipeline.store import combou_home
+
+MAX_PARAM_LEN = 500
+
+
+def tracking_uri() -> str:
+    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{combou_home() / 'mlflow.db'}"
+
+
+def _client(uri: Optional[str] = None):
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(uri or tracking_uri())
+
+
+class Tracker:
+    def __init__(self, experiment: str = "combou", uri: Optional[str] = None):
+        self.uri = uri or tracking_uri()
+        self.client = _client(self.uri)
+        exp = self.client.get_experiment_by_name(experiment)
+        if exp is None:
+            artifact_root = None
+            if self.uri.startswith("sqlite:"):  # keep artifacts beside the database, not in the cwd
+                artifact_root = (Path(self.uri.removeprefix("sqlite:///")).parent / "mlartifacts").as_uri()
+            self.experiment_id = self.client.create_experiment(experiment, artifact_location=artifact_root)
+        else:
+            self.experiment_id = exp.experiment_id
+        self.experiment = experiment
+
+    # --- runs ------------------------------------------------------------------------------------
+    def start_parent(self, name: str, params: dict[str, Any], tags: dict[str, str]) -> str:
+        run = self.client.create_run(self.experiment_id, run_name=name, tags={**tags, "combou.role": "grid"})
+        self.log_params(run.info.run_id, params)
+        return run.info.run_id
+
+    def child(self, parent_id: str, run_name: str, identity: str, params: dict[str, Any], tags: dict[str, str]) -> str:
+        """A child run for `identity` (the run's train_combo key). An unfinished child with the same
+        identity (a killed or crashed launch) is continued, not duplicated."""
+        found = self.client.search_runs(
+            [self.experiment_id], filter_string=f"tags.`combou.identity` = '{identity}'",
+            max_results=20, order_by=["attributes.start_time DESC"])
+        for r in found:
+            if r.info.status in ("RUNNING", "FAILED", "KILLED"):
+                self.client.set_tag(r.info.run_id, "mlflow.parentRunId", parent_id)
+                self.client.update_run(r.info.run_id, status="RUNNING")
+                return r.info.run_id
+        run = self.client.create_run(self.experiment_id, run_name=run_name, tags={
+            **tags, "mlflow.parentRunId": parent_id, "combou.identity": identity, "combou.role": "run"})
+        self.log_params(run.info.run_id, params)
+        return run.info.run_id
+
+    def finish(self, run_id: str, status: str = "FINISHED") -> None:
+        self.client.set_terminated(run_id, status=status)
+
+    # --- data ------------------------------------------------------------------------------------
+    def log_params(self, run_id: str, params: dict[str, Any]) -> None:
+        from mlflow.entities import Param
+
+        items = [Param(k, str(v)[:MAX_PARAM_LEN]) for k, v in sorted(params.items())]
+        for i in range(0, len(items), 100):
+            self.client.log_batch(run_id, params=items[i:i + 100])
+
+    def last_step(self, run_id: str, key: str = "epoch") -> int:
+        m = self.client.get_run(run_id).data.metrics
+        return int(m[key]) if key in m else 0
+
+    def log_history(self, run_id: str, history: Iterable[dict], step_key: str = "epoch",
+                    marker: Optional[str] = None) -> int:
+        """Log per-epoch dicts (step = their `epoch`) after the last one logged under `marker`
+        (default: the step key itself); returns the number of epochs logged."""
+        from mlflow.entities import Metric
+
+        marker = marker or step_key
+        done = self.last_step(run_id, marker)
+        now = int(time.time() * 1000)
+        metrics, n = [], 0
+        for rec in history:
+            step = int(rec[step_key])
+            if step <= done:
+                continue
+            n += 1
+            for k, v in rec.items():
+                if isinstance(v, (int, float)) and math.isfinite(v) and k != step_key:
+                    metrics.append(Metric(k, float(v), now, step))
+            metrics.append(Metric(marker, float(step), now, step))  # written last: the resume marker
+        for i in range(0, len(metrics), 1000):
+            self.client.log_batch(run_id, metrics=metrics[i:i + 1000])
+        return n
+
+    def log_metrics(self, run_id: str, metrics: dict[str, float], step: int = 0) -> None:
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        items = [Metric(k, float(v), now, step) for k, v in metrics.items()
+                 if isinstance(v, (int, float)) and math.isfinite(v)]
+        if items:
+            self.client.log_batch(run_id, metrics=items)
+
+    def log_artifact(self, run_id: str, path: str | Path, artifact_path: Optional[str] = None) -> None:
+        self.client.log_artifact(run_id, str(path), artifact_path)
+
+
+class EpochLogger:
+    """Buffers a stage's per-epoch metrics and logs them in batches (every `every` epochs or `seconds`)."""
+
+    def __init__(self, uri: str, experiment: str, run_id: str, every: int = 10, seconds: float = 30.0):
+        self.tracker = Tracker(experiment, uri)
+        self.run_id, self.every, self.seconds = run_id, every, seconds
+        self.pending: list[dict] = []
+        self.last_flush = time.time()
+
+    def __call__(self, stage: str, metrics: dict) -> None:
+        if stage != "train_combo" or "epoch" not in metrics:
+            return
+        self.pending.append(metrics)
+        if len(self.pending) >= self.every or time.time() - self.last_flush > self.seconds:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.pending:
+            self.tracker.log_history(self.run_id, self.pending)
+            self.pending = []
+        self.last_flush = time.time()

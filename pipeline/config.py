@@ -1,0 +1,211 @@
+"""The run configuration: profiles (readable TOML files in pipeline/profiles/), config files (TOML or
+YAML) and `--set a.b=value` overrides, merged and validated before anything runs."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from combou_core.config import ComboConfig, ConfigBase, ConfigError, EnsembleConfig, _positive, _require
+
+PROFILES_DIR = Path(__file__).parent / "profiles"
+
+
+@dataclass(frozen=True)
+class DataConfig(ConfigBase):
+    labeled_source: str = "expert"
+    """Where L comes from: 'expert' (generated with the shipped expert), 'random', or a dataset id."""
+    unlabeled_source: str = "random"
+    """Where U comes from: 'random', 'expert', or a dataset id (rewards are dropped)."""
+    n_labeled: int = 10_000
+    """Transitions in L."""
+    n_unlabeled: int = 1_000_000
+    """Transitions in U."""
+    seed: int = 0
+    """Seed of data generation and the split; shared by all run seeds so they see the same L and U."""
+
+    def __post_init__(self):
+        _positive(self, "n_labeled", "n_unlabeled")
+        for n in ("labeled_source", "unlabeled_source"):
+            v = getattr(self, n)
+            _require(isinstance(v, str) and v != "", f"DataConfig.{n}", f"must be 'expert', 'random' or a dataset id, got {v!r}")
+
+
+@dataclass(frozen=True)
+class RunSettings(ConfigBase):
+    device: str = "cpu"
+    """torch device for training ('cpu', 'cuda', 'cuda:1')."""
+    threads: int = 1
+    """torch intra-op threads per stage (1 is steady on a busy machine)."""
+    final_window: int = 100
+    """`final/normalized_score` = mean eval score over this many last epochs (the paper: last 100 of 1000)."""
+    final_eval_episodes: int = 10
+    """Episodes of the evaluation stage after training."""
+
+    def __post_init__(self):
+        _positive(self, "threads", "final_window", "final_eval_episodes")
+        _require(self.device == "cpu" or self.device.startswith("cuda"), "RunSettings.device",
+                 f"must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+
+
+@dataclass(frozen=True)
+class PipelineConfig(ConfigBase):
+    profile: str = "custom"
+    """Name of the profile this config came from (a tag on every run)."""
+    data: DataConfig = field(default_factory=DataConfig)
+    """Data sources and sizes."""
+    dynamics: EnsembleConfig = field(default_factory=EnsembleConfig)
+    """Dynamics model P(Δs | s, a)."""
+    reward: EnsembleConfig = field(default_factory=EnsembleConfig)
+    """Reward model R(r | s, a)."""
+    combo: ComboConfig = field(default_factory=ComboConfig)
+    """COMBO actor-critic."""
+    run: RunSettings = field(default_factory=RunSettings)
+    """Device, threads, evaluation protocol."""
+    env_overrides: dict = field(default_factory=dict)
+    """Per-env overrides, e.g. {"walker2d": {"combo.rollout.horizon": 1}} (OfflineRL-Kit's settings)."""
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]):
+        data = dict(data)
+        overrides = data.pop("env_overrides", {}) or {}
+        cfg = super().from_dict(data)
+        return cfg.replace(env_overrides=dict(overrides))
+
+    def for_env(self, env: str) -> "PipelineConfig":
+        """This config with `env_overrides[env]` applied (validated)."""
+        over = self.env_overrides.get(env)
+        if not over:
+            return self
+        d = self.to_dict()
+        for k, v in over.items():
+            set_path(d, k, v)
+        return _build(d)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = super().to_dict()
+        d["env_overrides"] = {k: dict(v) for k, v in self.env_overrides.items()}
+        return d
+
+
+def set_path(d: dict, dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    cur = d
+    for k in keys[:-1]:
+        if not isinstance(cur.get(k), dict):
+            raise ConfigError(f"--set {dotted}: {k!r} is not a config section")
+        cur = cur[k]
+    if keys[-1] not in cur:
+        raise ConfigError(f"--set {dotted}: unknown key {keys[-1]!r}; known here: {sorted(cur)}")
+    cur[keys[-1]] = value
+
+
+def parse_value(text: str) -> Any:
+    """'1.0' -> 1.0, 'true' -> True, '[1, 2]' -> [1, 2], 'null' -> None, anything else a string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        low = text.lower()
+        if low in ("true", "false"):
+            return low == "true"
+        if low in ("none", "null"):
+            return None
+        return text
+
+
+def _read_file(path: Path) -> dict:
+    if not path.exists():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        if path.suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(path.read_text()) or {}
+        else:
+            data = tomllib.loads(path.read_text())
+    except Exception as e:  # noqa: BLE001 - any parse failure is the user's file
+        raise ConfigError(f"config file {path}: cannot parse ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: top level must be a table")
+    return data
+
+
+def _merge(base: dict, over: dict, where: str = "") -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if k not in out and k != "env_overrides":
+            raise ConfigError(f"config: unknown key {where + k!r}; known: {sorted(base)}")
+        out[k] = _merge(out[k], v, f"{where}{k}.") if isinstance(v, dict) and isinstance(out.get(k), dict) \
+            and k != "env_overrides" else v
+    return out
+
+
+def available_profiles() -> list[str]:
+    return sorted(p.stem for p in PROFILES_DIR.glob("*.toml"))
+
+
+def load_config(profile: str = "smoke", files: tuple[str, ...] = (), overrides: tuple[str, ...] = ()) -> PipelineConfig:
+    """Profile, then config files in order, then `--set` overrides; validated as a whole."""
+    ppath = PROFILES_DIR / f"{profile}.toml"
+    if not ppath.exists():
+        raise ConfigError(f"unknown profile {profile!r}: choose from {', '.join(available_profiles())}")
+    d = PipelineConfig().to_dict()
+    d = _merge(d, _read_file(ppath))
+    d["profile"] = profile
+    for f in files:
+        d = _merge(d, _read_file(Path(f)))
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. combo.cql_weight=1.0")
+        k, v = item.split("=", 1)
+        set_path(d, k.strip(), parse_value(v.strip()))
+    cfg = _build(d)
+    for env in cfg.env_overrides:
+        cfg.for_env(env)  # validate every env's variant of the config now, not mid-grid
+    return cfg
+
+
+def _build(d: dict) -> PipelineConfig:
+    try:
+        return check_types(PipelineConfig.from_dict(d))
+    except TypeError as e:
+        raise ConfigError(f"config: {e}") from None
+
+
+def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    """{'combo': {'sac': {'gamma': .99}}} -> {'combo.sac.gamma': .99} (MLflow params)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_types(cfg: PipelineConfig) -> PipelineConfig:
+    """Dataclasses don't check types; catch the common mistake of a string where a number goes."""
+    import dataclasses
+    import typing
+
+    def walk(obj, where):
+        hints = typing.get_type_hints(type(obj))
+        for f in dataclasses.fields(obj):
+            v, h = getattr(obj, f.name), hints[f.name]
+            name = f"{where}{f.name}"
+            if isinstance(v, ConfigBase):
+                walk(v, name + ".")
+            elif h is int and (isinstance(v, bool) or not isinstance(v, int)):
+                raise ConfigError(f"{name}: expected an integer, got {v!r}")
+            elif h is float and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise ConfigError(f"{name}: expected a number, got {v!r}")
+            elif h is bool and not isinstance(v, bool):
+                raise ConfigError(f"{name}: expected true or false, got {v!r}")
+            elif h is str and not isinstance(v, str):
+                raise ConfigError(f"{name}: expected a string, got {v!r}")
+
+    walk(cfg, "")
+    return cfg

@@ -1,0 +1,148 @@
+"""Collect datasets in the gymnasium env: a uniform random policy, or an expert's sampled actions.
+
+Rollouts run in a synchronous vector env with SAME_STEP autoreset: the step that ends an episode
+returns the reset observation and puts the true final observation in infos["final_obs"], so every
+transition gets its real next observation and none is a reset artefact (the default NEXT_STEP mode
+would insert a dummy step after each done).
+
+The file lays episodes out contiguously, in the order they finished. Collection stops once finished
+episodes hold at least n transitions; the episode that crosses n is cut and ends the data without a
+done flag. Episodes still running at that point are discarded.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from combou_core.envs import env_spec, resolve_env_id
+from pipeline.dataset import DataError, Dataset, return_stats, validate_dataset
+from pipeline.expert import expert_paths, load_expert
+from pipeline.store import file_digest
+
+NUM_ENVS = 8
+Policy = Callable[[np.ndarray], np.ndarray]  # (E, obs_dim) float64 -> (E, act_dim)
+
+
+def _check_n(n: int) -> None:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
+        raise DataError(f"transition count must be a positive integer, got {n!r}")
+
+
+def _versions() -> dict:
+    import mujoco
+
+    return {"gymnasium": gym.__version__, "mujoco": mujoco.__version__, "numpy": np.__version__}
+
+
+def collect(env_id: str, n: int, seed: int, policy: Policy, progress: bool = True, num_envs: int = NUM_ENVS,
+            desc: str = "collect") -> tuple[dict[str, np.ndarray], dict]:
+    """Roll `policy` out until finished episodes hold >= n transitions; return the first n rows (whole
+    episodes in finishing order, the last one cut) and the episode stats tracked while collecting."""
+    envs = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})
+    steps: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next", "term", "trunc")}
+    ep_len = np.zeros(num_envs, dtype=np.int64)
+    ep_ret = np.zeros(num_envs, dtype=np.float64)
+    finished: list[tuple[int, int, int, float]] = []  # (end step, env, length, return), in finishing order
+    done_rows = 0
+    bar = tqdm(total=n, desc=desc, unit="step", disable=not (progress and sys.stderr.isatty()))
+    try:
+        obs, _ = envs.reset(seed=seed)
+        t = 0
+        while done_rows < n:
+            act = np.asarray(policy(obs), dtype=np.float32)
+            nxt, rew, term, trunc, infos = envs.step(act)
+            true_next = np.array(nxt, dtype=np.float64, copy=True)
+            if "final_obs" in infos:
+                for i in np.flatnonzero(infos["_final_obs"]):
+                    true_next[i] = infos["final_obs"][i]
+            for k, v in zip(steps, (obs, act, rew, true_next, term, trunc)):
+                steps[k].append(np.asarray(v))
+            ep_len += 1
+            ep_ret += rew
+            for i in np.flatnonzero(term | trunc):
+                finished.append((t, int(i), int(ep_len[i]), float(ep_ret[i])))
+                done_rows += int(ep_len[i])
+                bar.update(min(int(ep_len[i]), n - bar.n))
+                ep_len[i], ep_ret[i] = 0, 0.0
+            obs = nxt
+            t += 1
+    finally:
+        bar.close()
+        envs.close()
+
+    # (T, E, ...) -> each finished episode's rows, concatenated in finishing order.
+    stacked = {k: np.stack(v) for k, v in steps.items()}
+    rows_t, rows_e = [], []
+    for end, env, length, _ in finished:
+        rows_t.append(np.arange(end - length + 1, end + 1))
+        rows_e.append(np.full(length, env))
+    ti, ei = np.concatenate(rows_t)[:n], np.concatenate(rows_e)[:n]
+    arrays = {
+        "observations": stacked["obs"][ti, ei], "actions": stacked["act"][ti, ei],
+        "rewards": stacked["rew"][ti, ei], "next_observations": stacked["next"][ti, ei],
+        "terminals": stacked["term"][ti, ei], "timeouts": stacked["trunc"][ti, ei],
+    }
+    # Stats from the per-episode sums kept while stepping (a check on the stored rewards and flags).
+    kept, total = [], 0
+    for _, _, length, ret in finished:
+        kept.append((min(length, n - total), length, ret))
+        total += length
+        if total >= n:
+            break
+    complete = [(length, ret) for used, length, ret in kept if used == length]
+    stats = {
+        "episodes": len(kept), "complete_episodes": len(complete),
+        "episode_length_mean": float(np.mean([c[0] for c in complete])) if complete else None,
+        **return_stats(np.array([c[1] for c in complete])),
+    }
+    return arrays, stats
+
+
+def _dataset(env_id: str, arrays: dict, stats: dict, source: str, policy: dict, provenance: dict) -> Dataset:
+    validate_dataset(arrays, env_id, f"generated {source} data", require_rewards=True)
+    return Dataset(**arrays, env_id=env_id, role="labeled", source=source, provenance=provenance,
+                   policy=policy, episode_stats=stats)
+
+
+def generate_random(env: str, n: int, seed: int = 0, progress: bool = True) -> Dataset:
+    """n transitions of the uniform random policy (actions from numpy default_rng(seed))."""
+    env_id = resolve_env_id(env)
+    _check_n(n)
+    spec = env_spec(env_id)
+    low, high = np.asarray(spec.action_low), np.asarray(spec.action_high)
+    rng = np.random.default_rng(seed)
+    arrays, stats = collect(env_id, n, seed, lambda o: rng.uniform(low, high, size=(len(o), len(low))),
+                            progress, desc=f"{env_id} random")
+    prov = {"generator": "random", "env_id": env_id, "n": n, "seed": seed, "num_envs": NUM_ENVS, **_versions()}
+    return _dataset(env_id, arrays, stats, "random", {"kind": "uniform random"}, prov)
+
+
+def generate_expert(env: str, n: int, seed: int = 0, expert_dir=None, progress: bool = True) -> Dataset:
+    """n transitions of the expert's sampled (not deterministic) actions, as D4RL's expert sets."""
+    env_id = resolve_env_id(env)
+    _check_n(n)
+    # A private torch RNG stream: seeded sampling, and the caller's global stream is left untouched
+    # (building the actor before loading its weights draws from it too).
+    with torch.random.fork_rng(devices=[]):
+        actor, card = load_expert(env_id, expert_dir)
+        if card.get("env_id") != env_id:
+            raise DataError(f"expert card is for {card.get('env_id')!r}, not {env_id!r}")
+
+        def policy(obs: np.ndarray) -> np.ndarray:
+            return actor.act(torch.as_tensor(obs, dtype=torch.float32), deterministic=False).numpy()
+
+        torch.manual_seed(seed)
+        arrays, stats = collect(env_id, n, seed, policy, progress, desc=f"{env_id} expert")
+    pt, _ = expert_paths(env_id, expert_dir)
+    info = {"kind": "expert", "deterministic": False, "file": str(pt), "sha256": file_digest(pt),
+            **{k: card.get(k) for k in ("env_steps", "seed", "eval_return", "sampled_return", "command")}}
+    prov = {"generator": "expert", "env_id": env_id, "n": n, "seed": seed, "num_envs": NUM_ENVS,
+            "torch": torch.__version__, **_versions()}
+    return _dataset(env_id, arrays, stats, "expert", info, prov)

@@ -1,0 +1,39 @@
+"""Build the labeled set L and the unlabeled set U of an experiment from two sources.
+
+Any source can play either role: U is its source with rewards dropped (the key is absent, never zeros),
+L must come from a source that has rewards. Both are drawn independently, so when one source plays
+both roles L and U may share transitions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from pipeline.dataset import DataError, Dataset, take
+
+
+def split_labeled_unlabeled(labeled: Dataset, unlabeled: Dataset, n_labeled: int = 10_000,
+                            n_unlabeled: int = 1_000_000, seed: int = 0,
+                            whole_episodes: bool = True) -> tuple[Dataset, Dataset]:
+    """(L, U): n_labeled transitions of `labeled` and n_unlabeled of `unlabeled` without rewards.
+
+    With whole_episodes (default) each is whole episodes in a seeded random order, only the last one
+    cut; otherwise the first n transitions. Raises DataError if `labeled` has no rewards, if the two
+    sources are for different envs, or if a source has fewer transitions than asked."""
+    if not labeled.has_rewards:
+        raise DataError(f"labeled source {labeled.source!r} has no rewards: it can only be the unlabeled source")
+    if labeled.env_id != unlabeled.env_id:
+        raise DataError(f"labeled source is for {labeled.env_id}, unlabeled source for {unlabeled.env_id}")
+    for role, ds, n in (("labeled", labeled, n_labeled), ("unlabeled", unlabeled, n_unlabeled)):
+        if isinstance(n, int) and not isinstance(n, bool) and n > len(ds):
+            raise DataError(f"{role} source {ds.source!r} has {len(ds)} transitions, {n} asked")
+    # Distinct seeds per role, so one source in both roles is not drawn in the same order.
+    lab = take(labeled, n_labeled, whole_episodes, seed, what=f"labeled source {labeled.source!r}")
+    unl = take(unlabeled, n_unlabeled, whole_episodes, seed + 1, what=f"unlabeled source {unlabeled.source!r}")
+    lab = replace(lab, role="labeled",
+                  provenance={**lab.provenance, "split": {"role": "labeled", "n": n_labeled, "seed": seed,
+                                                          "whole_episodes": whole_episodes}})
+    unl = unl.without_rewards()
+    unl.provenance = {**unl.provenance, "split": {"role": "unlabeled", "n": n_unlabeled, "seed": seed + 1,
+                                                  "whole_episodes": whole_episodes}}
+    return lab, unl

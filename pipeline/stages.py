@@ -1,0 +1,392 @@
+"""The pipeline's stages as plain functions over the artifact store, and the plan of one run.
+
+    dataset (L source, U source) -> split -> train_dynamics ┐
+                                           -> train_reward ─┼-> label_unlabeled -> train_combo -> evaluate
+                                                            └──────────────────────┘
+
+A `StageCall` is one stage with its config and its input calls; its key (the artifact key) hashes the
+stage name and version, the config and the input keys, so a plan's keys are known before anything runs
+and a grid can share every artifact that several runs need (the L∪U dynamics model serves b2, v1, v2
+and v3 of one seed). `run_stage` computes a call under a cross-process file lock, or finds it cached.
+Device and thread settings are not in the keys: they change speed, not the experiment.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import logging
+import os
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Optional
+
+import numpy as np
+import torch
+
+from combou_core.buffers import TransitionBuffer
+from combou_core.checkpoint import atomic_save, safe_load
+from combou_core.combo import ComboData, ComboTrainer
+from combou_core.config import ComboConfig, EnsembleConfig
+from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
+from combou_core.envs import REF_RETURNS, env_spec, resolve_env_id, short_name, termination_fn
+from combou_core.errors import CombouError
+from combou_core.evaluation import evaluate
+from combou_core.labeling import unlabeled_rewards
+from combou_core.nets import TanhGaussianActor
+from combou_core.variants import VariantSpec
+
+from .config import PipelineConfig
+from .dataset import DATA_FILE, DATASET_STAGE, Dataset, find_dataset_artifact, read_dataset, write_dataset
+from .expert import expert_paths
+from .store import Artifact, ArtifactStore, artifact_key, file_digest
+
+log = logging.getLogger("combou")
+
+STAGE_ORDER = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "evaluate")
+
+
+@dataclass(frozen=True)
+class StageCall:
+    stage: str
+    config: dict
+    inputs: tuple[tuple[str, "StageCall"], ...] = ()
+    label: str = ""
+    fixed_key: Optional[str] = None  # an existing artifact (an imported dataset), not computed here
+
+    @property
+    def key(self) -> str:
+        if self.fixed_key:
+            return self.fixed_key
+        return artifact_key(self.stage, STAGES[self.stage].version, self.config,
+                            {name: call.key for name, call in self.inputs})
+
+    def walk(self) -> Iterator["StageCall"]:
+        """This call and all its upstream calls, inputs first."""
+        for _, c in self.inputs:
+            yield from c.walk()
+        yield self
+
+
+@dataclass
+class StageContext:
+    store: ArtifactStore
+    device: str = "cpu"
+    threads: int = 1
+    on_epoch: Optional[Callable[[str, dict], None]] = None  # (stage, metrics) for live tracking
+    progress: bool = True
+
+    def report(self, stage: str, metrics: dict) -> None:
+        if self.on_epoch:
+            self.on_epoch(stage, metrics)
+
+
+@dataclass(frozen=True)
+class Stage:
+    version: int
+    compute: Callable[[StageCall, dict[str, Artifact], Path, StageContext, Path], dict]
+    """compute(call, inputs, out_dir, ctx, scratch_dir) -> metrics; writes its files into out_dir."""
+
+
+# --- helpers -------------------------------------------------------------------------------------
+def _buffer(ds: Dataset, device: str, rewards: Optional[np.ndarray] = None) -> TransitionBuffer:
+    rew = rewards if rewards is not None else ds.rewards
+    return TransitionBuffer.from_arrays(ds.observations, ds.actions, ds.next_observations,
+                                        ds.terminals.astype(np.float32), rew, device=device)
+
+
+def _split_data(split: Artifact) -> tuple[Dataset, Dataset]:
+    return read_dataset(split.file("L.h5")), read_dataset(split.file("U.h5"))
+
+
+def _training_arrays(L: Dataset, U: Dataset, sources: list[str], target: str, device: str):
+    """Inputs (s, a), targets (Δs or r) and the labeled-row mask over the chosen sources.
+    Reward targets on U are 0 (UDS): R trains on U only in variants that zero U's rewards."""
+    parts = [(L, True)] + ([(U, False)] if "U" in sources else [])
+    xs, ys, src = [], [], []
+    for ds, labeled in parts:
+        xs.append(np.concatenate([ds.observations, ds.actions], 1))
+        if target == "delta_obs":
+            ys.append(ds.next_observations - ds.observations)
+        else:
+            ys.append((ds.rewards if labeled else np.zeros(len(ds), np.float32))[:, None])
+        src.append(np.full(len(ds), labeled))
+    t = lambda a, dt=torch.float32: torch.as_tensor(np.concatenate(a), dtype=dt, device=device)  # noqa: E731
+    return t(xs), t(ys), t(src, torch.bool)
+
+
+# --- stage functions -----------------------------------------------------------------------------
+def compute_dataset(call, inputs, out, ctx, scratch) -> dict:
+    from .generate import generate_expert, generate_random  # gymnasium-heavy; only when generating
+
+    c = call.config
+    gen = generate_expert if c["kind"] == "expert" else generate_random
+    ds = gen(c["env"], c["n"], c["seed"], progress=ctx.progress)
+    write_dataset(ds, out / DATA_FILE)
+    return ds.summary()
+
+
+def compute_split(call, inputs, out, ctx, scratch) -> dict:
+    from .split import split_labeled_unlabeled
+
+    c = call.config
+    lab = read_dataset(inputs["labeled"].file(DATA_FILE))
+    unl = read_dataset(inputs["unlabeled"].file(DATA_FILE))
+    L, U = split_labeled_unlabeled(lab, unl, c["n_labeled"], c["n_unlabeled"], c["seed"])
+    write_dataset(L, out / "L.h5")
+    write_dataset(U, out / "U.h5")
+    return {"split/labeled": len(L), "split/unlabeled": len(U)}
+
+
+def _compute_ensemble(target: str, name: str):
+    def compute(call, inputs, out, ctx, scratch) -> dict:
+        c = call.config
+        L, U = _split_data(inputs["split"])
+        x, y, src = _training_arrays(L, U, c["sources"], target, ctx.device)
+        model = ProbabilisticEnsemble(x.shape[1], y.shape[1], EnsembleConfig.from_dict(c["model"])).to(ctx.device)
+        history: list[dict] = []
+        for m in train_ensemble(model, x, y, src, seed=c["seed"], checkpoint=scratch / "checkpoint.pt", name=name):
+            history.append(m)
+            ctx.report(call.stage, m)
+        last = history[-1] if history else {}
+        model.save(out / f"{name}.pt")
+        (out / "history.json").write_text(json.dumps(history))
+        return {**{k: v for k, v in last.items() if k != "epoch"}, f"{name}/epochs": last.get("epoch", 0),
+                f"{name}/elite_holdout_mse": float(model.holdout_mse[model.elites].mean())}
+    return compute
+
+
+def compute_label(call, inputs, out, ctx, scratch) -> dict:
+    from combou_core.variants import VariantSpec as VS
+
+    c = call.config
+    _, U = _split_data(inputs["split"])
+    rm = ProbabilisticEnsemble.load(inputs["reward"].file("reward.pt"), ctx.device)
+    spec = VS.from_dict({**_LABEL_SPEC, "u_rewards": c["u_rewards"]})
+    obs = torch.as_tensor(U.observations, device=ctx.device)
+    act = torch.as_tensor(U.actions, device=ctx.device)
+    r = unlabeled_rewards(spec, obs, act, rm)
+    assert r is not None
+    rewards = r.cpu().numpy().astype(np.float32)
+    np.save(out / "rewards.npy", rewards, allow_pickle=False)
+    return {"label/reward_mean": float(rewards.mean()), "label/reward_std": float(rewards.std())}
+
+
+# label_unlabeled only needs u_rewards; the rest is a placeholder routing that passes validation.
+_LABEL_SPEC = {"name": "label", "dynamics_data": ["L", "U"], "reward_data": ["L"],
+               "critic_batch": {"L": 0.5, "U": 0.25, "model": 0.25}, "push_down": ["model"], "push_up": ["L"],
+               "rollout_starts": ["L"]}
+
+
+def compute_combo(call, inputs, out, ctx, scratch) -> dict:
+    c = call.config
+    env_id = c["env"]
+    spec = env_spec(env_id)
+    variant = VariantSpec.from_dict(c["variant"])
+    L, U = _split_data(inputs["split"])
+    u_buf = None
+    if variant.u_rewards != "none" or "U" in variant.rollout_starts:
+        rew = np.load(inputs["labels"].file("rewards.npy"), allow_pickle=False) if "labels" in inputs else None
+        u_buf = _buffer(U, ctx.device, rew if rew is not None else np.zeros(len(U), np.float32))
+    data = ComboData(
+        labeled=_buffer(L, ctx.device), unlabeled=u_buf,
+        dynamics=ProbabilisticEnsemble.load(inputs["dynamics"].file("dynamics.pt"), ctx.device),
+        reward_model=ProbabilisticEnsemble.load(inputs["reward"].file("reward.pt"), ctx.device),
+        terminated=termination_fn(env_id), action_low=spec.action_low, action_high=spec.action_high)
+    cfg = ComboConfig.from_dict(c["combo"])
+    trainer = ComboTrainer(data, cfg, variant, env_id, seed=c["seed"], device=ctx.device,
+                           checkpoint=scratch / "checkpoint.pt")
+    if trainer.resumed_from:
+        log.info("train_combo %s: resuming from epoch %d", call.label, trainer.resumed_from)
+        for m in trainer.history:  # the tracker skips epochs it already has
+            ctx.report(call.stage, m)
+    for m in _progress(trainer.run, cfg.epochs, trainer.epoch, f"COMBO {call.label}", ctx.progress):
+        ctx.report(call.stage, m)
+    actor = trainer.agent.actor
+    atomic_save({"state_dict": actor.state_dict(), "config": json.dumps(cfg.sac.to_dict()),
+                 "obs_dim": spec.obs_dim, "act_dim": spec.act_dim}, out / "policy.pt")
+    atomic_save(trainer.agent.state_dict(), out / "agent.pt")
+    (out / "history.json").write_text(json.dumps(trainer.history))
+    return {k: v for k, v in trainer.history[-1].items()} if trainer.history else {}
+
+
+def _progress(run, total: int, done: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, initial=done, desc=desc, unit="epoch", disable=not enabled or None, leave=False)
+    try:
+        for m in run():
+            bar.update(1)
+            if "eval/normalized_score" in m:
+                bar.set_postfix(score=f"{m['eval/normalized_score']:.1f}")
+            yield m
+    finally:
+        bar.close()
+
+
+def load_policy(path: Path, env_id: str) -> TanhGaussianActor:
+    from combou_core.config import SACConfig
+
+    blob = safe_load(path)
+    sac = SACConfig.from_dict(json.loads(blob["config"]))
+    spec = env_spec(env_id)
+    actor = TanhGaussianActor(spec.obs_dim, spec.act_dim, sac.actor_hidden, spec.action_low, spec.action_high)
+    actor.load_state_dict(blob["state_dict"])
+    return actor.eval()
+
+
+def compute_evaluate(call, inputs, out, ctx, scratch) -> dict:
+    c = call.config
+    combo = inputs["combo"]
+    history = json.loads(combo.file("history.json").read_text())
+    actor = load_policy(combo.file("policy.pt"), c["env"])
+    ev = evaluate(actor, c["env"], c["episodes"], seed=c["seed"])
+    metrics = {f"final_eval/{k.split('/', 1)[1]}": v for k, v in ev.items()}
+    scores = [h["eval/normalized_score"] for h in history if "eval/normalized_score" in h]
+    returns = [h["eval/return"] for h in history if "eval/return" in h]
+    if scores:
+        window = scores[-c["final_window"]:]
+        metrics.update({"final/normalized_score": float(np.mean(window)), "best/normalized_score": float(max(scores)),
+                        "final/return": float(np.mean(returns[-c["final_window"]:])), "best/return": float(max(returns))})
+    (out / "eval.json").write_text(json.dumps(metrics, indent=2))
+    return metrics
+
+
+STAGES: dict[str, Stage] = {
+    "dataset": Stage(1, compute_dataset),
+    "split": Stage(1, compute_split),
+    "train_dynamics": Stage(1, _compute_ensemble("delta_obs", "dynamics")),
+    "train_reward": Stage(1, _compute_ensemble("reward", "reward")),
+    "label_unlabeled": Stage(1, compute_label),
+    "train_combo": Stage(1, compute_combo),
+    "evaluate": Stage(1, compute_evaluate),
+}
+
+
+# --- planning ------------------------------------------------------------------------------------
+def dataset_call(source: str, env_id: str, n: int, seed: int, store: ArtifactStore) -> StageCall:
+    """'expert' / 'random' -> a generation call; anything else is a stored dataset id (checked now)."""
+    if source in ("expert", "random"):
+        cfg: dict[str, Any] = {"env": env_id, "kind": source, "n": n, "seed": seed}
+        if source == "expert":
+            pt, _ = expert_paths(env_id)
+            if not pt.exists():
+                raise CombouError(f"no shipped expert for {env_id} at {pt}: train one with "
+                                  f"`combou expert train --env {short_name(env_id)}` or use a dataset id")
+            cfg["expert_sha256"] = file_digest(pt)  # another expert is another dataset
+        return StageCall(DATASET_STAGE, cfg, label=f"{short_name(env_id)}/{source}")
+    art = find_dataset_artifact(store, source)
+    if art.manifest.get("metrics", {}).get("env_id") not in (None, env_id):
+        raise CombouError(f"dataset {source} is for {art.manifest['metrics']['env_id']}, not {env_id}")
+    return StageCall(DATASET_STAGE, dict(art.manifest.get("config", {})), label=art.manifest.get("name", source),
+                     fixed_key=art.key)
+
+
+def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, store: ArtifactStore) -> dict[str, StageCall]:
+    """Every stage call of one (env, variant, seed) run, by stage name."""
+    env_id = resolve_env_id(env)
+    name = short_name(env_id)
+    cfg = cfg.for_env(name)
+    d = cfg.data
+    label = f"{name}/{variant.name}/s{seed}"
+    lab = dataset_call(d.labeled_source, env_id, d.n_labeled, d.seed, store)
+    unl = dataset_call(d.unlabeled_source, env_id, d.n_unlabeled, d.seed, store)
+    split = StageCall("split", {"n_labeled": d.n_labeled, "n_unlabeled": d.n_unlabeled, "seed": d.seed},
+                      (("labeled", lab), ("unlabeled", unl)), label=f"{name}")
+    dyn = StageCall("train_dynamics", {"model": cfg.dynamics.to_dict(), "sources": sorted(variant.dynamics_data),
+                                       "seed": seed}, (("split", split),), label=f"{name}/s{seed}/P[{'+'.join(sorted(variant.dynamics_data))}]")
+    rew = StageCall("train_reward", {"model": cfg.reward.to_dict(), "sources": sorted(variant.reward_data),
+                                     "seed": seed}, (("split", split),), label=f"{name}/s{seed}/R[{'+'.join(sorted(variant.reward_data))}]")
+    calls = {"dataset": lab, "split": split, "train_dynamics": dyn, "train_reward": rew}
+    combo_inputs: list[tuple[str, StageCall]] = [("split", split), ("dynamics", dyn), ("reward", rew)]
+    if variant.u_rewards == "predicted":
+        labels = StageCall("label_unlabeled", {"u_rewards": "predicted"}, (("split", split), ("reward", rew)),
+                           label=f"{name}/s{seed}")
+        calls["label_unlabeled"] = labels
+        combo_inputs.append(("labels", labels))
+    combo = StageCall("train_combo", {"combo": cfg.combo.to_dict(), "variant": variant.to_dict(), "env": env_id,
+                                      "seed": seed}, tuple(combo_inputs), label=label)
+    ev = StageCall("evaluate", {"env": env_id, "episodes": cfg.run.final_eval_episodes, "seed": 1_000_000 + seed,
+                                "final_window": cfg.run.final_window}, (("combo", combo),), label=label)
+    calls.update({"train_combo": combo, "evaluate": ev})
+    return calls
+
+
+# --- running -------------------------------------------------------------------------------------
+@contextmanager
+def _file_lock(path: Path):
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)  # blocks while another process computes the same artifact
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@dataclass
+class StageResult:
+    stage: str
+    key: str
+    path: str
+    cached: bool
+    seconds: float
+    metrics: dict = field(default_factory=dict)
+
+
+def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageResult:
+    """Compute `call` (its inputs must be in the store) or find it cached. `force` recomputes it."""
+    store, t0 = ctx.store, time.time()
+    key = call.key
+    if call.fixed_key:
+        art = store.get(call.stage, key)
+        if art is None:
+            raise CombouError(f"{call.stage} {key} is missing from the store {store.root}")
+        return StageResult(call.stage, key, str(art.path), True, 0.0, art.metrics)
+    with _file_lock(store.lock_dir() / f"{call.stage}-{key}.lock"):
+        art = store.get(call.stage, key)
+        if art is not None and force:
+            store.discard(call.stage, key)
+            art = None
+        if art is not None:
+            return StageResult(call.stage, key, str(art.path), True, time.time() - t0, art.metrics)
+        inputs = {}
+        for name, c in call.inputs:
+            a = store.get(c.stage, c.key)
+            if a is None:
+                raise CombouError(f"{call.stage} {call.label}: input {name} ({c.stage} {c.key}) is not in the store")
+            inputs[name] = a
+        torch.set_num_threads(ctx.threads)
+        scratch = store.scratch_dir(call.stage, key)
+        manifest = {"version": STAGES[call.stage].version, "config": call.config, "label": call.label,
+                    "inputs": {n: c.key for n, c in call.inputs}, "versions": _versions()}
+        with store.writer(call.stage, key, manifest) as out:
+            metrics = STAGES[call.stage].compute(call, inputs, out, ctx, scratch)
+            manifest["metrics"] = metrics
+            manifest["seconds"] = time.time() - t0
+        store.clear_scratch(call.stage, key)
+        art = store.get(call.stage, key)
+        assert art is not None
+        return StageResult(call.stage, key, str(art.path), False, time.time() - t0, metrics)
+
+
+def _versions() -> dict:
+    import gymnasium
+
+    import combou_core
+
+    return {"combou": combou_core.__version__, "torch": torch.__version__, "numpy": np.__version__,
+            "gymnasium": gymnasium.__version__, "pid": os.getpid()}
+
+
+def run_plan(calls: list[StageCall], ctx: StageContext, force_keys: frozenset[str] = frozenset()) -> list[StageResult]:
+    """Run calls (and their upstream) in dependency order, each unique key once."""
+    seen: set[str] = set()
+    results = []
+    for top in calls:
+        for c in top.walk():
+            if c.key not in seen:
+                seen.add(c.key)
+                results.append(run_stage(c, ctx, force=c.key in force_keys))
+    return results

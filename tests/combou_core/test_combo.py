@@ -1,0 +1,183 @@
+"""COMBO's conservative term and trainer: the closed form, its knobs, its effect on Q, the guards."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from combou_core.checkpoint import DivergenceError
+from combou_core.combo import ComboTrainer, batch_counts
+from combou_core.config import RolloutConfig
+from combou_core.sac import Batch
+from combou_core.variants import VARIANTS
+
+from conftest import PENDULUM, tiny_combo_config, without_timings
+
+
+def trainer_for(data, **changes) -> ComboTrainer:
+    return ComboTrainer(data, tiny_combo_config(**changes), VARIANTS["b1"], None, seed=0)
+
+
+def test_batch_counts_largest_remainder():
+    assert batch_counts({"L": 0.5, "model": 0.5}, 256) == {"L": 128, "model": 128}
+    assert batch_counts({"L": 0.5, "U": 0.25, "model": 0.25}, 256) == {"L": 128, "U": 64, "model": 64}
+    odd = batch_counts({"L": 0.5, "U": 0.25, "model": 0.25}, 255)
+    assert odd == {"L": 127, "U": 64, "model": 64}  # remainders .5, .75, .75: the two .75s get the spare rows
+    thirds = batch_counts({"a": 1 / 3, "b": 1 / 3, "c": 1 / 3}, 100)
+    assert sum(thirds.values()) == 100 and sorted(thirds.values()) == [33, 33, 34]
+
+
+class StateCritic(nn.Module):
+    """Q_e(s, a) = (e + 1)·s[0], whatever the action: makes the conservative term computable by hand."""
+
+    ensemble = 2
+
+    def forward(self, obs, act):
+        return torch.stack([obs[:, 0] * (e + 1) for e in range(self.ensemble)])
+
+
+class StateActor(nn.Module):
+    """Actions 0 with log π = s[1]: the π(s) and π(s') corrections are the states' second coordinate."""
+
+    def forward(self, obs):
+        return torch.zeros(obs.shape[0], 1), obs[:, 1].clone()
+
+
+@pytest.mark.parametrize("temperature", [1.0, 0.5])
+def test_conservative_loss_matches_the_formula_state_by_state(pendulum_combo_data, temperature):
+    """T·logsumexp over each push-down state's own 3R values (uniform − log u, π(s) − log π(s),
+    π(s') − log π(s')) minus the mean Q over push-up pairs, per critic, times cql_weight. A reshape that
+    mixed states (OfflineRL-Kit's bug) would break the per-state grouping checked here."""
+    R, w = 3, 2.5
+    tr = trainer_for(pendulum_combo_data, num_repeat=R, cql_weight=w, temperature=temperature)
+    tr.agent.critic, tr.agent.actor = StateCritic(), StateActor()
+    n = 6
+    gen = torch.Generator().manual_seed(0)
+    obs, next_obs = torch.randn(n, 4, generator=gen), torch.randn(n, 4, generator=gen)
+    batch = Batch(obs, torch.zeros(n, 1), torch.zeros(n), next_obs, torch.zeros(n))
+    slices = {"L": slice(0, 2), "model": slice(2, 6)}
+    q = torch.arange(12, dtype=torch.float32).view(2, 6)
+    loss, metrics = tr.conservative_loss(batch, slices, q)
+
+    log_u = -math.log(6.0)  # uniform density on [-3, 3]
+    T = temperature
+    expected = 0.0
+    for e in range(2):
+        per_state = []
+        for i in range(2, 6):
+            qi = (e + 1) * float(obs[i, 0])
+            vals = [qi - log_u] * R + [qi - float(obs[i, 1])] * R + [qi - float(next_obs[i, 1])] * R
+            per_state.append(T * math.log(sum(math.exp(v / T) for v in vals)))
+        push_down = sum(per_state) / len(per_state)
+        push_up = float(q[e, 0:2].mean())
+        expected += w * (push_down - push_up)
+    assert float(loss) == pytest.approx(expected, rel=1e-5)
+    assert float(metrics["loss/conservative"]) == pytest.approx(expected, rel=1e-5)
+
+
+def test_logsumexp_runs_over_3_num_repeat_values(pendulum_combo_data, monkeypatch):
+    for R in (1, 3, 7):
+        tr = trainer_for(pendulum_combo_data, num_repeat=R)
+        tr.do_rollout()
+        batch, slices = tr.sample_batch()
+        shapes = []
+        real = torch.logsumexp
+
+        def spy(x, dim, *a, **k):
+            shapes.append((tuple(x.shape), dim))
+            return real(x, dim, *a, **k)
+
+        monkeypatch.setattr(torch, "logsumexp", spy)
+        tr.conservative_loss(batch, slices, tr.agent.critic(batch.obs, batch.act))
+        monkeypatch.undo()
+        n_down = tr.counts["model"]  # b1 pushes down at the model rows of the batch
+        assert shapes == [((2, n_down, 3 * R), -1)]
+
+
+def test_temperature_and_num_repeat_change_the_conservative_loss(pendulum_combo_data):
+    """Same batch, same samples, one knob changed at a time. T·logsumexp(v/T) grows with T (its
+    derivative is the softmax entropy), and a logsumexp over more values is larger."""
+    tr = trainer_for(pendulum_combo_data)
+    tr.do_rollout()
+    torch.manual_seed(1)
+    batch, slices = tr.sample_batch()
+    q = tr.agent.critic(batch.obs, batch.act).detach()
+
+    def loss_with(**changes):
+        tr.cfg = tiny_combo_config(**changes)
+        torch.manual_seed(2)
+        return float(tr.conservative_loss(batch, slices, q)[0].detach())
+
+    by_t = [loss_with(temperature=t) for t in (0.5, 1.0, 2.0)]
+    assert by_t[0] < by_t[1] < by_t[2], by_t
+    by_r = [loss_with(num_repeat=r) for r in (1, 10)]
+    assert by_r[1] > by_r[0] + 1.0, by_r  # ≈ 2 critics · log(30 / 3) apart
+    assert loss_with(cql_weight=0.0) == 0.0
+    assert loss_with(cql_weight=4.0) == pytest.approx(2 * loss_with(cql_weight=2.0), rel=1e-6)
+
+
+def test_conservative_term_trains_the_critics_only(pendulum_combo_data):
+    tr = trainer_for(pendulum_combo_data)
+    tr.do_rollout()
+    batch, slices = tr.sample_batch()
+    loss, _ = tr.conservative_loss(batch, slices, tr.agent.critic(batch.obs, batch.act))
+    loss.backward()
+    assert all(p.grad is None for p in tr.agent.actor.parameters())
+    assert all(p.grad is not None for p in tr.agent.critic.parameters())
+
+
+def q_gap(trainer: ComboTrainer, buffer, n: int = 2000) -> float:
+    """Mean Q at the dataset's actions minus mean Q at uniform random actions, same states."""
+    gen = torch.Generator().manual_seed(0)
+    obs, act = buffer.obs[:n], buffer.act[:n]
+    rand = torch.rand(n, 1, generator=gen) * 6 - 3
+    with torch.no_grad():
+        return float(trainer.agent.critic(obs, act).mean() - trainer.agent.critic(obs, rand).mean())
+
+
+def test_cql_weight_pushes_q_up_at_data_and_down_at_random_actions(pendulum_data, pendulum_combo_data):
+    gaps = {}
+    for w in (0.0, 5.0):
+        cfg = tiny_combo_config(cql_weight=w, num_repeat=5)
+        cfg = cfg.replace(sac=cfg.sac.replace(batch_size=128, actor_hidden=(64, 64), critic_hidden=(64, 64)),
+                          rollout=RolloutConfig(start_states=500, horizon=5, every=1000))
+        tr = ComboTrainer(pendulum_combo_data, cfg, VARIANTS["b1"], None, seed=0)
+        tr.do_rollout()
+        for _ in range(100):
+            tr.train_step()
+        gaps[w] = q_gap(tr, pendulum_data["buffer"])
+    assert gaps[5.0] > 0.3, gaps
+    assert gaps[5.0] > gaps[0.0] + 0.5, gaps
+
+
+def test_run_is_deterministic_on_cpu(pendulum_combo_data):
+    histories = []
+    for _ in range(2):
+        tr = ComboTrainer(pendulum_combo_data, tiny_combo_config(), VARIANTS["b1"], PENDULUM, seed=3)
+        histories.append(without_timings(list(tr.run())))
+    assert len(histories[0]) == 2 and "eval/return" in histories[0][0]
+    assert histories[0] == histories[1]
+
+
+def test_run_yields_epoch_metrics(pendulum_combo_data):
+    tr = ComboTrainer(pendulum_combo_data, tiny_combo_config(epochs=3, eval_every=2), VARIANTS["b1"], PENDULUM)
+    seen = []
+    hist = list(tr.run(progress=lambda e, n: seen.append((e, n))))
+    assert [h["epoch"] for h in hist] == [1, 2, 3] and seen == [(1, 3), (2, 3), (3, 3)]
+    assert ["eval/return" in h for h in hist] == [False, True, True]  # every 2nd epoch and the last
+    for k in ("loss/critic", "loss/conservative", "q/data", "q/ood", "rollout/transitions"):
+        assert k in hist[0]
+    assert tr.step == 60 and tr.model_buffer.size > 0
+
+
+def test_absurd_learning_rate_raises_divergence_error(pendulum_combo_data):
+    cfg = tiny_combo_config(epochs=5, eval_episodes=0)
+    cfg = cfg.replace(sac=cfg.sac.replace(critic_lr=1e8))
+    tr = ComboTrainer(pendulum_combo_data, cfg, VARIANTS["b1"], PENDULUM)
+    with pytest.raises(DivergenceError, match=r"combo diverged at epoch [1-5]: (q/\w+|loss/\w+|parameter \S+)") as e:
+        for _ in tr.run():
+            pass
+    assert "combo" in str(e.value) and "epoch" in str(e.value)

@@ -1,0 +1,178 @@
+"""The probabilistic ensemble (dynamics / reward model) and its batched building blocks."""
+
+from __future__ import annotations
+
+import inspect
+
+import pytest
+import torch
+
+from combou_core.checkpoint import DivergenceError
+from combou_core.config import EnsembleConfig
+from combou_core.dynamics import ProbabilisticEnsemble, _split_counts, train_ensemble
+from combou_core.nets import EnsembleLinear, EnsembleMLP
+
+NOISE_STD = torch.tensor([0.1, 0.3])
+FAST = dict(ensemble_size=5, elites=3, hidden=(64, 64), weight_decay=(1e-5, 1e-5, 1e-5))
+
+
+def linear_gaussian(n: int, A: torch.Tensor, std: torch.Tensor, gen: torch.Generator):
+    x = torch.randn(n, A.shape[0], generator=gen)
+    return x, x @ A + torch.randn(n, A.shape[1], generator=gen) * std
+
+
+# --- batched members ---------------------------------------------------------------------------------
+def test_ensemble_linear_equals_per_member_matmul():
+    torch.manual_seed(0)
+    layer = EnsembleLinear(4, 3, 5)
+    x = torch.randn(4, 7, 3)
+    out = layer(x)
+    assert out.shape == (4, 7, 5)
+    for e in range(4):
+        torch.testing.assert_close(out[e], x[e] @ layer.weight[e] + layer.bias[e], rtol=1e-6, atol=1e-6)
+    shared = torch.randn(7, 3)  # a 2-D input goes to every member
+    out = layer(shared)
+    for e in range(4):
+        torch.testing.assert_close(out[e], shared @ layer.weight[e] + layer.bias[e], rtol=1e-6, atol=1e-6)
+    # One batched op, no Python loop over members.
+    assert "for " not in inspect.getsource(EnsembleLinear.forward)
+
+
+def test_ensemble_members_are_independent():
+    torch.manual_seed(0)
+    net = EnsembleMLP(3, 4, 2, (8, 8), "swish")
+    x = torch.randn(5, 4)
+    before = net(x).detach().clone()
+    with torch.no_grad():
+        for layer in net.layers:
+            layer.weight[1].add_(1.0)
+    after = net(x)
+    torch.testing.assert_close(after[0], before[0])
+    torch.testing.assert_close(after[2], before[2])
+    assert not torch.allclose(after[1], before[1])
+    # Members are initialised independently.
+    assert not torch.allclose(net.layers[0].weight[0], net.layers[0].weight[1])
+
+
+# --- learning a known system -------------------------------------------------------------------------
+def test_learns_linear_gaussian_system_to_the_noise_floor():
+    gen = torch.Generator().manual_seed(0)
+    A = torch.randn(3, 2, generator=gen) * 0.5
+    x, y = linear_gaussian(4000, A, NOISE_STD, gen)
+    cfg = EnsembleConfig(**FAST, max_epochs=60)
+    model = ProbabilisticEnsemble(3, 2, cfg)
+    history = list(train_ensemble(model, x, y, seed=0))
+
+    # Early stopping ended training before the cap.
+    assert len(history) < cfg.max_epochs, f"ran all {len(history)} epochs"
+    assert [h["epoch"] for h in history] == list(range(1, len(history) + 1))
+
+    floor = float(NOISE_STD.pow(2).mean())  # per-member MSE averages over the output dims
+    elite_mse = model.holdout_mse[model.elites]
+    assert float(elite_mse.max()) < 1.15 * floor, (elite_mse, floor)
+
+    # holdout_mse is the holdout error of the restored (best-snapshot) members: recompute it on the
+    # same split train_ensemble drew (torch.randperm with a generator seeded by `seed`).
+    perm = torch.randperm(4000, generator=torch.Generator().manual_seed(0))
+    hold = perm[:min(int(cfg.holdout_fraction * 4000), cfg.max_holdout)]
+    torch.testing.assert_close(model.member_mse(x[hold], y[hold]), model.holdout_mse)
+
+    # Elites are exactly the members with the lowest holdout error.
+    assert set(model.elites.tolist()) == set(torch.argsort(model.holdout_mse)[:cfg.elites].tolist())
+    assert len(set(model.elites.tolist())) == cfg.elites
+
+    # On fresh inputs: the mean is the true map, the predicted std the true noise, per dim.
+    x_test = torch.randn(2000, 3, generator=gen)
+    mean_err = (model.predict_mean(x_test) - x_test @ A).pow(2).mean()
+    assert float(mean_err) < 0.1 * floor
+    with torch.no_grad():
+        _, logvar = model(x_test)
+    std = (0.5 * logvar[model.elites]).exp().mean(dim=(0, 1))
+    assert torch.all((std - NOISE_STD).abs() < 0.2 * NOISE_STD), (std, NOISE_STD)
+
+
+def test_labeled_fraction_upsamples_the_small_labeled_source():
+    """L (200 rows) and U (5000 rows) follow different linear maps; with labeled_fraction = 0.9 the
+    model follows L's map much more closely than when both are sampled in proportion (None)."""
+    gen = torch.Generator().manual_seed(1)
+    A_L = torch.randn(3, 2, generator=gen)
+    A_U = -A_L
+    std = torch.tensor([0.05, 0.05])
+    xL, yL = linear_gaussian(200, A_L, std, gen)
+    xU, yU = linear_gaussian(5000, A_U, std, gen)
+    x, y = torch.cat([xL, xU]), torch.cat([yL, yU])
+    source = torch.cat([torch.ones(200, dtype=torch.bool), torch.zeros(5000, dtype=torch.bool)])
+    x_test = torch.randn(2000, 3, generator=gen)
+
+    errors = {}
+    for frac in (0.9, None):
+        cfg = EnsembleConfig(**FAST, max_epochs=15, labeled_fraction=frac, epoch_size=2560)
+        model = ProbabilisticEnsemble(3, 2, cfg)
+        for _ in train_ensemble(model, x, y, source=source, seed=0):
+            pass
+        errors[frac] = float((model.predict_mean(x_test) - x_test @ A_L).pow(2).mean())
+    # Proportional sampling sees ~4% L: it mostly learns U's map (error ~ |2 A_L|^2 per dim).
+    assert errors[0.9] < 0.25 * errors[None], errors
+
+
+def test_labeled_fraction_sets_the_share_of_each_minibatch(monkeypatch):
+    gen = torch.Generator().manual_seed(2)
+    xL, xU = torch.randn(100, 2, generator=gen) + 100.0, torch.randn(1000, 2, generator=gen)  # L is marked by x > 50
+    x = torch.cat([xL, xU])
+    y = x[:, :1].clone()
+    source = torch.arange(1100) < 100
+    cfg = EnsembleConfig(ensemble_size=2, elites=1, hidden=(8,), weight_decay=(0.0, 0.0), max_epochs=1,
+                         labeled_fraction=0.75, batch_size=64, epoch_size=128)
+    model = ProbabilisticEnsemble(2, 1, cfg)
+    shares = []
+    real_loss = ProbabilisticEnsemble.loss
+
+    def spy(self, xb, yb):
+        shares.append(float((xb[..., 0] > 50).float().mean()))
+        assert xb.shape == (2, 64, 2)  # (members, batch, in): one bootstrap draw per member
+        return real_loss(self, xb, yb)
+
+    monkeypatch.setattr(ProbabilisticEnsemble, "loss", spy)
+    list(train_ensemble(model, x, y, source=source))
+    assert shares == [48 / 64] * 2
+    assert _split_counts(256, [0.9, 0.1]) == [230, 26]
+    assert sum(_split_counts(255, [1 / 3, 2 / 3])) == 255
+
+
+def test_sample_draws_from_the_elites_only():
+    torch.manual_seed(0)
+    cfg = EnsembleConfig(ensemble_size=4, elites=2, hidden=(16,), weight_decay=(0.0, 0.0))
+    model = ProbabilisticEnsemble(3, 2, cfg)
+    with torch.no_grad():
+        model.net.layers[-1].bias[:, :, :2] += torch.tensor([0.0, 10.0, 20.0, 30.0]).view(4, 1, 1)  # member means far apart
+        model.elites.copy_(torch.tensor([1, 3]))
+    x = torch.randn(4000, 3)
+    s = model.sample(x)
+    mean, _ = model(x)
+    nearest = (s.unsqueeze(0) - mean).pow(2).sum(-1).argmin(0)  # (B,) member closest to each draw
+    counts = torch.bincount(nearest, minlength=4)
+    assert counts[0] == 0 and counts[2] == 0
+    assert 1700 < counts[1] < 2300 and 1700 < counts[3] < 2300, counts  # uniform over the elites
+    torch.testing.assert_close(model.predict_mean(x, chunk=1000), mean[[1, 3]].mean(0))
+
+
+def test_train_ensemble_is_deterministic():
+    gen = torch.Generator().manual_seed(3)
+    x, y = linear_gaussian(600, torch.randn(3, 2, generator=gen), NOISE_STD, gen)
+    cfg = EnsembleConfig(ensemble_size=3, elites=2, hidden=(16, 16), weight_decay=(0.0, 0.0, 0.0), max_epochs=4)
+    runs = []
+    for _ in range(2):
+        model = ProbabilisticEnsemble(3, 2, cfg)
+        runs.append((list(train_ensemble(model, x, y, seed=5)), model.state_dict()))
+    assert runs[0][0] == runs[1][0]
+    for k, v in runs[0][1].items():
+        assert torch.equal(v, runs[1][1][k]), k
+
+
+def test_train_ensemble_divergence_names_the_model():
+    gen = torch.Generator().manual_seed(4)
+    x, y = linear_gaussian(300, torch.randn(3, 2, generator=gen), NOISE_STD, gen)
+    cfg = EnsembleConfig(ensemble_size=2, elites=1, hidden=(16,), weight_decay=(0.0, 0.0), lr=1e12, max_epochs=50)
+    with pytest.raises(DivergenceError, match=r"reward diverged at epoch \d+: reward/"):
+        for _ in train_ensemble(ProbabilisticEnsemble(3, 2, cfg), x, y * 1e20, name="reward"):
+            pass

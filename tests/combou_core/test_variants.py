@@ -1,0 +1,165 @@
+"""The five variants as data routing: batch composition, push-down / push-up sets, rollout starts.
+
+U's rewards: there is no labeling module in the core yet (no combou_core/labeling.py), so the reward
+U carries is checked through the `u_rewards` field only (zero for v2, R's predictions for b2/v3)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from combou_core.buffers import TransitionBuffer
+from combou_core.combo import ComboData, ComboTrainer
+from combou_core.config import ComboConfig, EnsembleConfig, RolloutConfig
+from combou_core.dynamics import ProbabilisticEnsemble
+from combou_core.variants import SOURCES, VARIANTS, VariantError, VariantSpec, get_variant
+
+OBS, ACT = 3, 1
+U_MARK, MODEL_MARK = 7.0, -7.0  # U and model states are constant rows, L states are N(0, 1)
+R = 2  # num_repeat
+
+EXPECTED = {
+    #        counts of 256                         push-down       push-up       U rewards    P on      R on
+    "b1": ({"L": 128, "model": 128},             {"model"},      {"L"},        "none",      {"L"},      {"L"}),
+    "b2": ({"L": 128, "U": 64, "model": 64},     {"model"},      {"L", "U"},   "predicted", {"L", "U"}, {"L"}),
+    "v1": ({"L": 128, "model": 128},             {"model"},      {"L"},        "none",      {"L", "U"}, {"L"}),
+    "v2": ({"L": 128, "U": 64, "model": 64},     {"model"},      {"L", "U"},   "zero",      {"L", "U"}, {"L", "U"}),
+    "v3": ({"L": 128, "U": 64, "model": 64},     {"model", "U"}, {"L"},        "predicted", {"L", "U"}, {"L"}),
+}
+
+
+def source_of(rows: torch.Tensor) -> list[str]:
+    out = []
+    for r in rows:
+        if torch.all(r == U_MARK):
+            out.append("U")
+        elif torch.all(r == MODEL_MARK):
+            out.append("model")
+        else:
+            out.append("L")
+    return out
+
+
+def make_trainer(variant: VariantSpec, with_u: bool = True) -> ComboTrainer:
+    torch.manual_seed(0)
+    n = 300
+    L = TransitionBuffer.from_arrays(torch.randn(n, OBS), torch.rand(n, ACT) * 2 - 1, torch.randn(n, OBS),
+                                     torch.zeros(n), torch.ones(n))
+    U = TransitionBuffer.from_arrays(torch.full((n, OBS), U_MARK), torch.rand(n, ACT) * 2 - 1,
+                                     torch.full((n, OBS), U_MARK), torch.zeros(n), torch.zeros(n))
+    ecfg = EnsembleConfig(ensemble_size=2, elites=1, hidden=(8,), weight_decay=(0.0, 0.0))
+    data = ComboData(L, U if with_u else None, ProbabilisticEnsemble(OBS + ACT, OBS, ecfg),
+                     ProbabilisticEnsemble(OBS + ACT, 1, ecfg),
+                     lambda s: torch.zeros(s.shape[:-1], dtype=torch.bool), (-1.0,), (1.0,))
+    base = ComboConfig()
+    cfg = ComboConfig(sac=base.sac.replace(actor_hidden=(16,), critic_hidden=(16,)), num_repeat=R,
+                      rollout=RolloutConfig(start_states=50, horizon=2, every=10, retain=2),
+                      epochs=1, steps_per_epoch=1, eval_episodes=0)
+    trainer = ComboTrainer(data, cfg, variant, None, seed=0)
+    m = 200
+    trainer.model_buffer.add(torch.full((m, OBS), MODEL_MARK), torch.rand(m, ACT) * 2 - 1,
+                             torch.zeros(m), torch.full((m, OBS), MODEL_MARK), torch.zeros(m))
+    return trainer
+
+
+@pytest.mark.parametrize("name", list(EXPECTED))
+def test_variant_routing(name):
+    counts, push_down, push_up, u_rewards, p_data, r_data = EXPECTED[name]
+    v = VARIANTS[name]
+    assert get_variant(name.upper()) is v
+    assert (v.u_rewards, set(v.dynamics_data), set(v.reward_data)) == (u_rewards, p_data, r_data)
+    assert v.uses_unlabeled == (name != "b1")
+
+    trainer = make_trainer(v)
+    assert trainer.counts == counts
+    assert sum(trainer.counts.values()) == trainer.cfg.sac.batch_size
+
+    # Rollouts branch from L for b1/v1, from L ∪ U for the others.
+    starts = set(source_of(trainer.start_obs))
+    assert starts == ({"L"} if name in ("b1", "v1") else {"L", "U"})
+
+    # The minibatch is assembled source by source.
+    batch, slices = trainer.sample_batch()
+    assert batch.obs.shape == (256, OBS)
+    for src, sl in slices.items():
+        assert set(source_of(batch.obs[sl])) == {src}
+        assert sl.stop - sl.start == counts[src]
+
+    # Push-down: the states whose sampled actions the critic sees in the conservative term.
+    seen = []
+    hook = trainer.agent.critic.register_forward_hook(lambda mod, inp, out: seen.append(inp[0].detach()))
+    q = torch.zeros(trainer.agent.critic.ensemble, 256)
+    for src, value in (("L", 1.0), ("U", 10.0), ("model", 100.0)):
+        if src in slices:
+            q[:, slices[src]] = value
+    _, metrics = trainer.conservative_loss(batch, slices, q)
+    hook.remove()
+    assert len(seen) == 1  # all 3R samples of all critics in one forward pass
+    srcs = source_of(seen[0])
+    assert set(srcs) == push_down
+    for src in push_down:  # every push-down state of the batch, 3R times each
+        assert srcs.count(src) == counts[src] * 3 * R
+
+    # Push-up: the mean of Q(s, a) over the push-up rows of the batch.
+    rows = {"L": (128, 1.0), "U": (64, 10.0)}
+    expected_up = sum(rows[s][0] * rows[s][1] for s in push_up) / sum(rows[s][0] for s in push_up)
+    assert float(metrics["q/push_up"]) == pytest.approx(expected_up)
+
+    # And a whole gradient step runs (with a real rollout into the model buffer).
+    trainer.do_rollout()
+    out = trainer.train_step()
+    assert all(bool(torch.isfinite(t)) for t in out.values())
+
+
+@pytest.mark.parametrize("name", ["b2", "v2", "v3"])
+def test_variants_with_u_need_unlabeled_data(name):
+    with pytest.raises(ValueError, match=name):
+        make_trainer(VARIANTS[name], with_u=False)
+
+
+@pytest.mark.parametrize("name", ["b1", "v1"])
+def test_variants_without_u_in_the_critic_run_without_unlabeled_data(name):
+    trainer = make_trainer(VARIANTS[name], with_u=False)
+    trainer.train_step()
+
+
+def test_unknown_variant_names_the_choices():
+    with pytest.raises(VariantError, match="b1, b2, v1, v2, v3") as e:
+        get_variant("v9")
+    assert "'v9'" in str(e.value)
+
+
+def spec(**changes) -> VariantSpec:
+    return dataclasses.replace(VARIANTS["v2"], **changes)
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(critic_batch=(("L", 0.5), ("U", 0.3), ("model", 0.3))), "sum to 1"),
+    (dict(critic_batch=(("L", 0.5), ("U", 0.25), ("real", 0.25))), "critic_batch needs"),
+    (dict(critic_batch=(("L", 1.25), ("model", -0.25))), "non-negative"),
+    (dict(u_rewards="none", reward_data=("L",)), "U is in the critic batch but has no rewards"),
+    (dict(u_rewards="guessed"), "u_rewards must be"),
+    (dict(reward_data=("U",)), "reward_data must include L"),
+    (dict(reward_data=("L", "U"), u_rewards="predicted"), "R can train on U only with u_rewards = zero"),
+    (dict(dynamics_data=()), "dynamics_data must be a non-empty subset"),
+    (dict(rollout_starts=("L", "model")), "rollout_starts must be a non-empty subset"),
+    (dict(push_down=("model", "U"), critic_batch=(("L", 0.5), ("model", 0.5)), u_rewards="none",
+          reward_data=("L",)), "push_down sources \\['U'\\] are not in the critic batch"),
+    (dict(push_up=()), "push_up sources"),
+])
+def test_variant_spec_validation(changes, message):
+    with pytest.raises(VariantError, match=message):
+        spec(**changes)
+
+
+def test_variant_spec_round_trips_and_fractions():
+    for name, v in VARIANTS.items():
+        assert VariantSpec.from_dict(v.to_dict(), v.description) == v
+        assert abs(sum(v.batch_fractions.values()) - 1) < 1e-9
+        assert set(v.batch_fractions) <= set(SOURCES)
+    zero_share = spec(critic_batch=(("L", 0.5), ("U", 0.25), ("model", 0.25), ))
+    assert zero_share.batch_fractions == {"L": 0.5, "U": 0.25, "model": 0.25}
+    dropped = dataclasses.replace(VARIANTS["b1"], critic_batch=(("L", 0.5), ("U", 0.0), ("model", 0.5)))
+    assert dropped.batch_fractions == {"L": 0.5, "model": 0.5}  # a zero share is no source at all
