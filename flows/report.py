@@ -46,6 +46,8 @@ def smooth(y: np.ndarray, weight: float = 0.6) -> np.ndarray:
 
 
 def collect(name: str, parent_run_id: Optional[str] = None):
+    """The grid's latest parent run and, per (env, variant, seed), the newest finished child run in the
+    experiment (a later `stage --downstream` or a rerun of one variant replaces only its own rows)."""
     tr = Tracker(name)
     c = tr.client
     if parent_run_id is None:
@@ -54,8 +56,15 @@ def collect(name: str, parent_run_id: Optional[str] = None):
         if not parents:
             raise CombouError(f"no grid in MLflow experiment {name!r} (store {tr.uri}): run `combou grid --name {name}` first")
         parent_run_id = parents[0].info.run_id
-    children = c.search_runs([tr.experiment_id], f"tags.`mlflow.parentRunId` = '{parent_run_id}'", max_results=5000)
-    return tr, parent_run_id, children
+        filt = "tags.`combou.role` = 'run' and attributes.status = 'FINISHED'"
+    else:
+        filt = f"tags.`mlflow.parentRunId` = '{parent_run_id}'"
+    runs = c.search_runs([tr.experiment_id], filt, max_results=5000, order_by=["attributes.start_time DESC"])
+    latest: dict = {}
+    for r in runs:
+        ident = (r.data.tags.get("env"), r.data.tags.get("variant"), r.data.tags.get("seed"))
+        latest.setdefault(ident, r)
+    return tr, parent_run_id, list(latest.values())
 
 
 def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run_id: Optional[str] = None):
@@ -84,7 +93,8 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
         raise CombouError(f"grid {parent} in {name!r} has no finished runs to report")
     variants = [v for v in VARIANTS if any((e, v) in finals for e in envs)]
     lines = [f"# COMBOU report: {name}", "",
-             f"final/normalized_score (mean ± std over seeds) of MLflow grid run `{parent}`; "
+             f"final/normalized_score (mean ± std over seeds), experiment `{name}`, newest finished run per "
+             f"(env, variant, seed); logged to grid run `{parent}`; "
              "paper = the paper's Table 1.", "",
              "| method | " + " | ".join(f"{e} (ours) | {e} (paper)" for e in envs) + " |",
              "|---|" + "---|---|" * len(envs)]
