@@ -8,6 +8,8 @@ resumed stage, a cached stage and a live stage all end with each epoch logged ex
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import math
 import os
 import time
@@ -30,19 +32,37 @@ def _client(uri: Optional[str] = None):
     return MlflowClient(uri or tracking_uri())
 
 
+@contextlib.contextmanager
+def _init_lock(uri: str):
+    if not uri.startswith("sqlite:"):
+        yield
+        return
+    db = Path(uri.removeprefix("sqlite:///"))
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(db.parent / ".mlflow-init.lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 class Tracker:
     def __init__(self, experiment: str = "combou", uri: Optional[str] = None):
         self.uri = uri or tracking_uri()
-        self.client = _client(self.uri)
-        exp = self.client.get_experiment_by_name(experiment)
-        if exp is None:
-            artifact_root = None
-            if self.uri.startswith("sqlite:"):  # keep artifacts beside the database, not in the cwd
-                artifact_root = (Path(self.uri.removeprefix("sqlite:///")).parent / "mlartifacts").as_uri()
-            self.experiment_id = self.client.create_experiment(experiment, artifact_location=artifact_root)
-        else:
-            self.experiment_id = exp.experiment_id
         self.experiment = experiment
+        # Two launches on one sqlite store would race on its schema migration and on creating the
+        # experiment: the first use of the store is serialized across processes.
+        with _init_lock(self.uri):
+            self.client = _client(self.uri)
+            exp = self.client.get_experiment_by_name(experiment)
+            if exp is None:
+                artifact_root = None
+                if self.uri.startswith("sqlite:"):  # keep artifacts beside the database, not in the cwd
+                    artifact_root = (Path(self.uri.removeprefix("sqlite:///")).parent / "mlartifacts").as_uri()
+                self.experiment_id = self.client.create_experiment(experiment, artifact_location=artifact_root)
+            else:
+                self.experiment_id = exp.experiment_id
 
     # --- runs ------------------------------------------------------------------------------------
     def start_parent(self, name: str, params: dict[str, Any], tags: dict[str, str]) -> str:

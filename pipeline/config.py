@@ -47,8 +47,13 @@ class RunSettings(ConfigBase):
 
     def __post_init__(self):
         _positive(self, "threads", "final_window", "final_eval_episodes")
-        _require(self.device == "cpu" or self.device.startswith("cuda"), "RunSettings.device",
-                 f"must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        _require(isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")),
+                 "RunSettings.device", f"must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        if self.device.startswith("cuda"):
+            import torch
+
+            _require(torch.cuda.is_available(), "RunSettings.device",
+                     f"{self.device!r} asked but torch sees no CUDA device (torch {torch.__version__})")
 
 
 @dataclass(frozen=True)

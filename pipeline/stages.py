@@ -266,7 +266,7 @@ STAGES: dict[str, Stage] = {
 
 
 # --- planning ------------------------------------------------------------------------------------
-def dataset_call(source: str, env_id: str, n: int, seed: int, store: ArtifactStore) -> StageCall:
+def dataset_call(source: str, env_id: str, n: int, seed: int, store: ArtifactStore, role: str) -> StageCall:
     """'expert' / 'random' -> a generation call; anything else is a stored dataset id (checked now)."""
     if source in ("expert", "random"):
         cfg: dict[str, Any] = {"env": env_id, "kind": source, "n": n, "seed": seed}
@@ -278,8 +278,13 @@ def dataset_call(source: str, env_id: str, n: int, seed: int, store: ArtifactSto
             cfg["expert_sha256"] = file_digest(pt)  # another expert is another dataset
         return StageCall(DATASET_STAGE, cfg, label=f"{short_name(env_id)}/{source}")
     art = find_dataset_artifact(store, source)
-    if art.manifest.get("metrics", {}).get("env_id") not in (None, env_id):
-        raise CombouError(f"dataset {source} is for {art.manifest['metrics']['env_id']}, not {env_id}")
+    info = art.manifest.get("metrics", {})
+    if info.get("env_id") not in (None, env_id):
+        raise CombouError(f"dataset {source} is for {info['env_id']}, not {env_id}")
+    if info.get("transitions", n) < n:
+        raise CombouError(f"dataset {source} has {info['transitions']} transitions, {n} asked")
+    if role == "labeled" and info.get("has_rewards") is False:
+        raise CombouError(f"dataset {source} has no rewards: it cannot be the labeled source")
     return StageCall(DATASET_STAGE, dict(art.manifest.get("config", {})), label=art.manifest.get("name", source),
                      fixed_key=art.key)
 
@@ -291,8 +296,8 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
     cfg = cfg.for_env(name)
     d = cfg.data
     label = f"{name}/{variant.name}/s{seed}"
-    lab = dataset_call(d.labeled_source, env_id, d.n_labeled, d.seed, store)
-    unl = dataset_call(d.unlabeled_source, env_id, d.n_unlabeled, d.seed, store)
+    lab = dataset_call(d.labeled_source, env_id, d.n_labeled, d.seed, store, "labeled")
+    unl = dataset_call(d.unlabeled_source, env_id, d.n_unlabeled, d.seed, store, "unlabeled")
     split = StageCall("split", {"n_labeled": d.n_labeled, "n_unlabeled": d.n_unlabeled, "seed": d.seed},
                       (("labeled", lab), ("unlabeled", unl)), label=f"{name}")
     dyn = StageCall("train_dynamics", {"model": cfg.dynamics.to_dict(), "sources": sorted(variant.dynamics_data),

@@ -159,6 +159,8 @@ class ArtifactStore:
         """
         final = self.entry_dir(stage, key)
         final.parent.mkdir(parents=True, exist_ok=True)
+        for stale in final.parent.glob(f".{key}.tmp-*"):  # left by a killed writer (callers hold the key's lock)
+            shutil.rmtree(stale, ignore_errors=True)
         tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{key}.tmp-"))
         t0 = time.time()
         try:

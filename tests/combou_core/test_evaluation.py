@@ -1,0 +1,53 @@
+"""Policy evaluation with stand-in policies whose returns are known."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from combou_core.evaluation import evaluate
+
+from conftest import PD_GAINS, PENDULUM
+
+
+class FixedPolicy(nn.Module):
+    def __init__(self, fn):
+        super().__init__()
+        self.dummy = nn.Parameter(torch.zeros(1))
+        self.fn = fn
+        self.calls = []
+
+    def act(self, obs, deterministic=True):
+        self.calls.append(deterministic)
+        return self.fn(obs)
+
+
+def test_pd_controller_scores_the_full_episode():
+    gains = torch.tensor(PD_GAINS, dtype=torch.float32)
+    policy = FixedPolicy(lambda o: (o @ gains).clamp(-3, 3)[:, None])
+    out = evaluate(policy, PENDULUM, episodes=2, seed=0)
+    assert out["eval/return"] == 1000.0 and out["eval/length"] == 1000.0 and out["eval/return_std"] == 0.0
+    assert "eval/normalized_score" not in out  # no reference returns for this env
+    assert set(policy.calls) == {True}
+
+
+def test_each_env_counts_its_first_episode_only_and_scores_are_normalized():
+    gains = torch.tensor(PD_GAINS, dtype=torch.float32)
+
+    def balance_first_push_second(o):  # env 0 balances for 1000 steps, env 1 falls within a few
+        a = (o @ gains).clamp(-3, 3)[:, None]
+        a[1] = 3.0
+        return a
+
+    policy = FixedPolicy(balance_first_push_second)
+    out = evaluate(policy, PENDULUM, episodes=2, seed=0, refs=(0.0, 1000.0))
+    fall = 2 * out["eval/length"] - 1000  # length of env 1's first episode
+    assert 1 <= fall < 20
+    # InvertedPendulum pays 1 per step and 0 on the terminal step; env 1's later episodes (it is
+    # auto-reset while env 0 runs on) are not counted.
+    assert out["eval/return"] == pytest.approx((1000 + fall - 1) / 2)
+    assert out["eval/return_std"] == pytest.approx((1000 - fall + 1) / 2)
+    assert out["eval/normalized_score"] == pytest.approx(out["eval/return"] / 10)
+    again = evaluate(policy, PENDULUM, episodes=2, seed=0, refs=(0.0, 1000.0))
+    assert again == out  # seeded resets: the same numbers twice
