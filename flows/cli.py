@@ -61,9 +61,11 @@ def _check_home() -> None:
     from pipeline.store import combou_home
 
     home = combou_home()
-    probe = home if home.exists() else home.parent
+    probe = home
     while not probe.exists():
         probe = probe.parent
+    if not probe.is_dir():
+        raise CombouError(f"COMBOU_HOME {home} is not writable: {probe} is not a directory")
     if not os.access(probe, os.W_OK):
         raise CombouError(f"COMBOU_HOME {home} is not writable")
 

@@ -18,7 +18,7 @@ from combou_core.errors import CombouError
 from combou_core.variants import VARIANTS
 from pipeline.store import combou_home
 
-from .tracking import Tracker
+from .tracking import Tracker, tracking_uri
 
 # The paper's Table 1 (D4RL normalized score, mean ± std).
 PAPER = {
@@ -48,7 +48,9 @@ def smooth(y: np.ndarray, weight: float = 0.6) -> np.ndarray:
 def collect(name: str, parent_run_id: Optional[str] = None):
     """The grid's latest parent run and, per (env, variant, seed), the newest finished child run in the
     experiment (a later `stage --downstream` or a rerun of one variant replaces only its own rows)."""
-    tr = Tracker(name)
+    if not Path(tracking_uri().removeprefix("sqlite:///")).exists() and tracking_uri().startswith("sqlite:"):
+        raise CombouError(f"no MLflow store at {tracking_uri()}: run `combou grid --name {name}` first")
+    tr = Tracker(name, create=False)
     c = tr.client
     if parent_run_id is None:
         parents = c.search_runs([tr.experiment_id], "tags.`combou.role` = 'grid'", max_results=1,

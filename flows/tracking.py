@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterable, Optional
 
+from combou_core.errors import CombouError
 from pipeline.store import combou_home
 
 MAX_PARAM_LEN = 500
@@ -48,7 +49,7 @@ def _init_lock(uri: str):
 
 
 class Tracker:
-    def __init__(self, experiment: str = "combou", uri: Optional[str] = None):
+    def __init__(self, experiment: str = "combou", uri: Optional[str] = None, create: bool = True):
         self.uri = uri or tracking_uri()
         self.experiment = experiment
         # Two launches on one sqlite store would race on its schema migration and on creating the
@@ -56,6 +57,8 @@ class Tracker:
         with _init_lock(self.uri):
             self.client = _client(self.uri)
             exp = self.client.get_experiment_by_name(experiment)
+            if exp is None and not create:
+                raise CombouError(f"no MLflow experiment {experiment!r} in {self.uri}")
             if exp is None:
                 artifact_root = None
                 if self.uri.startswith("sqlite:"):  # keep artifacts beside the database, not in the cwd

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import ast
 import inspect
+import textwrap
 
 import pytest
 import torch
@@ -22,7 +24,7 @@ def linear_gaussian(n: int, A: torch.Tensor, std: torch.Tensor, gen: torch.Gener
 
 
 # --- batched members ---------------------------------------------------------------------------------
-def test_ensemble_linear_equals_per_member_matmul():
+def test_ensemble_linear_equals_per_member_matmul(monkeypatch):
     torch.manual_seed(0)
     layer = EnsembleLinear(4, 3, 5)
     x = torch.randn(4, 7, 3)
@@ -35,7 +37,13 @@ def test_ensemble_linear_equals_per_member_matmul():
     for e in range(4):
         torch.testing.assert_close(out[e], shared @ layer.weight[e] + layer.bias[e], rtol=1e-6, atol=1e-6)
     # One batched op, no Python loop over members.
-    assert "for " not in inspect.getsource(EnsembleLinear.forward)
+    tree = ast.parse(textwrap.dedent(inspect.getsource(EnsembleLinear.forward)))
+    assert not any(isinstance(n, (ast.For, ast.While, ast.comprehension)) for n in ast.walk(tree))
+    calls = []
+    real = torch.baddbmm
+    monkeypatch.setattr(torch, "baddbmm", lambda *a, **k: calls.append(1) or real(*a, **k))
+    layer(x)
+    assert calls == [1]
 
 
 def test_ensemble_members_are_independent():

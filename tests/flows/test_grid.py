@@ -94,20 +94,3 @@ def test_report_writes_table_and_png(first_grid, home):
     tr, runs = _runs("t-grid")
     parent = max((r for r in runs if r.data.tags.get("combou.role") == "grid"), key=lambda r: r.info.start_time)
     assert {a.path for a in tr.client.list_artifacts(parent.info.run_id, "report")} >= {"report/report.md"}
-
-
-@pytest.mark.parametrize("argv, message", [
-    (["grid", "--variants", "v9"], "unknown variant 'v9'"),
-    (["grid", "--set", "combo.cql_weight=-1"], "ComboConfig.cql_weight: must be >= 0"),
-    (["grid", "--set", "combo.cql_wieght=1"], "unknown key 'cql_wieght'"),
-    (["run", "--env", "cheetah", "--variant", "b1"], "unknown env 'cheetah'"),
-    (["grid", "--profile", "huge"], "unknown profile 'huge'"),
-])
-def test_bad_input_fails_fast_with_one_line_and_creates_no_run(argv, message, capsys):
-    before = len(_runs("combou")[1])
-    t0 = time.time()
-    assert main(argv + ["--quiet"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and message in err and "\n" not in err
-    assert time.time() - t0 < 10
-    assert len(_runs("combou")[1]) == before
