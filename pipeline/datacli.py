@@ -83,21 +83,21 @@ def _store_or_reuse(store: ArtifactStore, config: dict, make, name=None) -> int:
 
 
 def cmd_generate(args) -> int:
-    from pipeline.generate import generate_expert, generate_random  # gym/torch only when needed
+    from pipeline.stages import StageContext, generation_call, run_stage  # the pipeline's own stage
 
     env_id = resolve_env_id(args.env)
-    config = {"env": env_id, "kind": args.kind, "n": args.n, "seed": args.seed}
     if args.kind == "expert":
         expert_mod.load_expert(env_id, args.expert_dir)  # fails early, with the hint to train one
-        pt, _ = expert_mod.expert_paths(env_id, args.expert_dir)
-        config["expert_sha256"] = file_digest(pt)  # another expert is another dataset
-
-        def make():
-            return generate_expert(env_id, args.n, args.seed, args.expert_dir)
+    call = generation_call(env_id, args.kind, args.n, args.seed, args.expert_dir)
+    res = run_stage(call, StageContext(ArtifactStore()))
+    if res.cached:
+        print(f"reusing stored dataset {call.label} ({res.path})")
     else:
-        def make():
-            return generate_random(env_id, args.n, args.seed)
-    return _store_or_reuse(ArtifactStore(), config, make)
+        s = res.metrics
+        ret = "" if s.get("return_mean") is None else f", return {s['return_mean']:.1f} ± {s['return_std']:.1f}"
+        print(f"stored {s['transitions']} transitions, {s['episodes']} episodes{ret}")
+    print(res.key)
+    return 0
 
 
 def cmd_import(args) -> int:

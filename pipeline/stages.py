@@ -122,8 +122,10 @@ def compute_dataset(call, inputs, out, ctx, scratch) -> dict:
     from .generate import generate_expert, generate_random  # gymnasium-heavy; only when generating
 
     c = call.config
-    gen = generate_expert if c["kind"] == "expert" else generate_random
-    ds = gen(c["env"], c["n"], c["seed"], progress=ctx.progress)
+    if c["kind"] == "expert":
+        ds = generate_expert(c["env"], c["n"], c["seed"], expert_dir=c.get("expert_dir"), progress=ctx.progress)
+    else:
+        ds = generate_random(c["env"], c["n"], c["seed"], progress=ctx.progress)
     write_dataset(ds, out / DATA_FILE)
     return ds.summary()
 
@@ -266,17 +268,25 @@ STAGES: dict[str, Stage] = {
 
 
 # --- planning ------------------------------------------------------------------------------------
+def generation_call(env_id: str, kind: str, n: int, seed: int, expert_dir: Optional[str] = None) -> StageCall:
+    """Generate n transitions with the random policy or an expert (the shipped one unless `expert_dir`).
+    `combou data generate` and the pipeline share this call, so they share the artifact."""
+    cfg: dict[str, Any] = {"env": env_id, "kind": kind, "n": n, "seed": seed}
+    if kind == "expert":
+        pt, _ = expert_paths(env_id, Path(expert_dir) if expert_dir else None)
+        if not pt.exists():
+            raise CombouError(f"no expert for {env_id} at {pt}: train one with "
+                              f"`combou expert train --env {short_name(env_id)}` or use a dataset id")
+        cfg["expert_sha256"] = file_digest(pt)  # another expert is another dataset
+        if expert_dir:
+            cfg["expert_dir"] = str(Path(expert_dir).resolve())
+    return StageCall(DATASET_STAGE, cfg, label=f"{short_name(env_id)}-{kind}-{n}-s{seed}")
+
+
 def dataset_call(source: str, env_id: str, n: int, seed: int, store: ArtifactStore, role: str) -> StageCall:
     """'expert' / 'random' -> a generation call; anything else is a stored dataset id (checked now)."""
     if source in ("expert", "random"):
-        cfg: dict[str, Any] = {"env": env_id, "kind": source, "n": n, "seed": seed}
-        if source == "expert":
-            pt, _ = expert_paths(env_id)
-            if not pt.exists():
-                raise CombouError(f"no shipped expert for {env_id} at {pt}: train one with "
-                                  f"`combou expert train --env {short_name(env_id)}` or use a dataset id")
-            cfg["expert_sha256"] = file_digest(pt)  # another expert is another dataset
-        return StageCall(DATASET_STAGE, cfg, label=f"{short_name(env_id)}/{source}")
+        return generation_call(env_id, source, n, seed)
     art = find_dataset_artifact(store, source)
     info = art.manifest.get("metrics", {})
     if info.get("env_id") not in (None, env_id):
@@ -364,7 +374,7 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
             inputs[name] = a
         torch.set_num_threads(ctx.threads)
         scratch = store.scratch_dir(call.stage, key)
-        manifest = {"version": STAGES[call.stage].version, "config": call.config, "label": call.label,
+        manifest = {"version": STAGES[call.stage].version, "config": call.config, "name": call.label,
                     "inputs": {n: c.key for n, c in call.inputs}, "versions": _versions()}
         with store.writer(call.stage, key, manifest) as out:
             metrics = STAGES[call.stage].compute(call, inputs, out, ctx, scratch)

@@ -170,6 +170,7 @@ def test_train_ensemble_is_deterministic():
     cfg = EnsembleConfig(ensemble_size=3, elites=2, hidden=(16, 16), weight_decay=(0.0, 0.0, 0.0), max_epochs=4)
     runs = []
     for _ in range(2):
+        torch.manual_seed(0)  # initial weights come from the caller's generator
         model = ProbabilisticEnsemble(3, 2, cfg)
         runs.append((list(train_ensemble(model, x, y, seed=5)), model.state_dict()))
     assert runs[0][0] == runs[1][0]

@@ -178,20 +178,22 @@ def test_train_ensemble_resume_equals_the_uninterrupted_run(tmp_path):
 
 
 def test_online_run_resume_equals_the_uninterrupted_run(tmp_path):
-    cfg = OnlineSACConfig(sac=SACConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=64),
-                          total_steps=1500, start_steps=300, checkpoint_every=500, eval_every=500,
-                          eval_episodes=2)
+    # Checkpoints are taken at episode ends, so with checkpoint_every = eval_every a break at the first
+    # evaluation would find no checkpoint yet (a trivial "resume" from scratch); checkpoint_every is half
+    # of eval_every here so the break at the first evaluation resumes from a real mid-run checkpoint.
+    cfg = OnlineSACConfig(sac=SACConfig(actor_hidden=(16, 16), critic_hidden=(16, 16), batch_size=32),
+                          total_steps=1000, start_steps=200, checkpoint_every=250, eval_every=500,
+                          eval_episodes=1)
     straight = OnlineRun(PENDULUM, cfg, seed=4)
     full = list(straight.run())
-    assert [h["step"] for h in full] == [500.0, 1000.0, 1500.0]
+    assert [h["step"] for h in full] == [500.0, 1000.0]
 
     ckpt = tmp_path / "online.pt"
     crashed = OnlineRun(PENDULUM, cfg, seed=4, checkpoint=ckpt)
-    for i, _ in enumerate(crashed.run()):
-        if i == 1:
-            break  # at the second evaluation (step 1000); the last checkpoint is from the first episode end after 500
+    for _ in crashed.run():
+        break  # a crash at the first evaluation (step 500)
     resumed = OnlineRun(PENDULUM, cfg, seed=4, checkpoint=ckpt)
-    assert resumed.resumed_from is not None and 500 <= resumed.resumed_from < 1000
+    assert resumed.resumed_from is not None and 250 <= resumed.resumed_from < 500
     list(resumed.run())
     assert without_timings(resumed.history) == without_timings(full)
     assert resumed.train_returns == straight.train_returns
