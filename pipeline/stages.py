@@ -147,6 +147,7 @@ def _compute_ensemble(target: str, name: str):
         c = call.config
         L, U = _split_data(inputs["split"])
         x, y, src = _training_arrays(L, U, c["sources"], target, ctx.device)
+        torch.manual_seed(c["seed"])  # the initial weights are part of the experiment, not of process history
         model = ProbabilisticEnsemble(x.shape[1], y.shape[1], EnsembleConfig.from_dict(c["model"])).to(ctx.device)
         history: list[dict] = []
         for m in train_ensemble(model, x, y, src, seed=c["seed"], checkpoint=scratch / "checkpoint.pt", name=name):

@@ -14,7 +14,7 @@ from combou_core.config import RolloutConfig
 from combou_core.sac import Batch
 from combou_core.variants import VARIANTS
 
-from conftest import PENDULUM, tiny_combo_config, without_timings
+from core_testlib import PENDULUM, tiny_combo_config, without_timings
 
 
 def trainer_for(data, **changes) -> ComboTrainer:
@@ -114,7 +114,7 @@ def test_temperature_and_num_repeat_change_the_conservative_loss(pendulum_combo_
     by_t = [loss_with(temperature=t) for t in (0.5, 1.0, 2.0)]
     assert by_t[0] < by_t[1] < by_t[2], by_t
     by_r = [loss_with(num_repeat=r) for r in (1, 10)]
-    assert by_r[1] > by_r[0] + 1.0, by_r  # ≈ 2 critics · log(30 / 3) apart
+    assert by_r[1] > by_r[0] + 1.0, by_r  # ≈ cql_weight 5 · 2 critics · log(30 / 3) ≈ 23 apart
     assert loss_with(cql_weight=0.0) == 0.0
     assert loss_with(cql_weight=4.0) == pytest.approx(2 * loss_with(cql_weight=2.0), rel=1e-6)
 

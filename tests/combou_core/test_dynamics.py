@@ -46,6 +46,40 @@ def test_ensemble_linear_equals_per_member_matmul(monkeypatch):
     assert calls == [1]
 
 
+def test_ensemble_linear_single_output_matches_the_batched_matmul():
+    """Whatever kernel serves a one-unit head (the critics' Q output), values and gradients are those
+    of x @ W[e] + b[e]; checked against torch.baddbmm and by finite differences."""
+    torch.manual_seed(0)
+    layer = EnsembleLinear(3, 6, 1).double()
+    x = torch.randn(3, 9, 6, dtype=torch.float64, requires_grad=True)
+    out = layer(x)
+    ref_x = x.detach().clone().requires_grad_(True)
+    w = layer.weight.detach().clone().requires_grad_(True)
+    b = layer.bias.detach().clone().requires_grad_(True)
+    ref = torch.baddbmm(b, ref_x, w)
+    assert out.shape == ref.shape == (3, 9, 1)
+    torch.testing.assert_close(out, ref)
+    g = torch.randn_like(ref)
+    out.backward(g)
+    ref.backward(g)
+    torch.testing.assert_close(x.grad, ref_x.grad)
+    torch.testing.assert_close(layer.weight.grad, w.grad)
+    torch.testing.assert_close(layer.bias.grad, b.grad)
+    shared = torch.randn(5, 6, dtype=torch.float64, requires_grad=True)  # 2-D input, expanded to all members
+    assert torch.autograd.gradcheck(lambda inp, W, B: _with_params(layer, W, B)(inp),
+                                    (shared, layer.weight.detach().clone().requires_grad_(True),
+                                     layer.bias.detach().clone().requires_grad_(True)))
+
+
+def _with_params(layer: EnsembleLinear, W: torch.Tensor, B: torch.Tensor):
+    def f(inp):
+        clone = EnsembleLinear(layer.ensemble, layer.in_features, layer.out_features).double()
+        del clone.weight, clone.bias
+        clone.weight, clone.bias = W, B  # plain tensors so gradcheck can perturb them
+        return clone(inp)
+    return f
+
+
 def test_ensemble_members_are_independent():
     torch.manual_seed(0)
     net = EnsembleMLP(3, 4, 2, (8, 8), "swish")

@@ -8,7 +8,7 @@ from torch import nn
 
 from combou_core.evaluation import evaluate
 
-from conftest import PD_GAINS, PENDULUM
+from core_testlib import PD_GAINS, PENDULUM
 
 
 class FixedPolicy(nn.Module):

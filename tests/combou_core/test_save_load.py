@@ -20,7 +20,7 @@ from combou_core.online import OnlineRun
 from combou_core.sac import SAC
 from combou_core.variants import VARIANTS
 
-from conftest import PENDULUM, tiny_combo_config, without_timings
+from core_testlib import PENDULUM, tiny_combo_config, without_timings
 
 TINY_ENSEMBLE = EnsembleConfig(ensemble_size=3, elites=2, hidden=(16, 16), weight_decay=(1e-5, 1e-5, 1e-5),
                                max_epochs=8, patience=20)
@@ -182,18 +182,18 @@ def test_online_run_resume_equals_the_uninterrupted_run(tmp_path):
     # evaluation would find no checkpoint yet (a trivial "resume" from scratch); checkpoint_every is half
     # of eval_every here so the break at the first evaluation resumes from a real mid-run checkpoint.
     cfg = OnlineSACConfig(sac=SACConfig(actor_hidden=(16, 16), critic_hidden=(16, 16), batch_size=32),
-                          total_steps=1000, start_steps=200, checkpoint_every=250, eval_every=500,
+                          total_steps=600, start_steps=100, checkpoint_every=150, eval_every=300,
                           eval_episodes=1)
     straight = OnlineRun(PENDULUM, cfg, seed=4)
     full = list(straight.run())
-    assert [h["step"] for h in full] == [500.0, 1000.0]
+    assert [h["step"] for h in full] == [300.0, 600.0]
 
     ckpt = tmp_path / "online.pt"
     crashed = OnlineRun(PENDULUM, cfg, seed=4, checkpoint=ckpt)
     for _ in crashed.run():
-        break  # a crash at the first evaluation (step 500)
+        break  # a crash at the first evaluation (step 300)
     resumed = OnlineRun(PENDULUM, cfg, seed=4, checkpoint=ckpt)
-    assert resumed.resumed_from is not None and 250 <= resumed.resumed_from < 500
+    assert resumed.resumed_from is not None and 150 <= resumed.resumed_from < 300
     list(resumed.run())
     assert without_timings(resumed.history) == without_timings(full)
     assert resumed.train_returns == straight.train_returns

@@ -1,7 +1,6 @@
-"""The five variants as data routing: batch composition, push-down / push-up sets, rollout starts.
-
-U's rewards: there is no labeling module in the core yet (no combou_core/labeling.py), so the reward
-U carries is checked through the `u_rewards` field only (zero for v2, R's predictions for b2/v3)."""
+"""The five variants as data routing: batch composition, push-down / push-up sets, rollout starts,
+and the rewards U carries (`labeling.unlabeled_rewards`: none for b1/v1, 0 for v2, R's predictions for
+b2/v3)."""
 
 from __future__ import annotations
 
@@ -14,6 +13,7 @@ from combou_core.buffers import TransitionBuffer
 from combou_core.combo import ComboData, ComboTrainer
 from combou_core.config import ComboConfig, EnsembleConfig, RolloutConfig
 from combou_core.dynamics import ProbabilisticEnsemble
+from combou_core.labeling import unlabeled_rewards
 from combou_core.variants import SOURCES, VARIANTS, VariantError, VariantSpec, get_variant
 
 OBS, ACT = 3, 1
@@ -47,11 +47,12 @@ def make_trainer(variant: VariantSpec, with_u: bool = True) -> ComboTrainer:
     n = 300
     L = TransitionBuffer.from_arrays(torch.randn(n, OBS), torch.rand(n, ACT) * 2 - 1, torch.randn(n, OBS),
                                      torch.zeros(n), torch.ones(n))
-    U = TransitionBuffer.from_arrays(torch.full((n, OBS), U_MARK), torch.rand(n, ACT) * 2 - 1,
-                                     torch.full((n, OBS), U_MARK), torch.zeros(n), torch.zeros(n))
     ecfg = EnsembleConfig(ensemble_size=2, elites=1, hidden=(8,), weight_decay=(0.0, 0.0))
-    data = ComboData(L, U if with_u else None, ProbabilisticEnsemble(OBS + ACT, OBS, ecfg),
-                     ProbabilisticEnsemble(OBS + ACT, 1, ecfg),
+    reward_model = ProbabilisticEnsemble(OBS + ACT, 1, ecfg)
+    u_obs, u_act = torch.full((n, OBS), U_MARK), torch.rand(n, ACT) * 2 - 1
+    u_rew = unlabeled_rewards(variant, u_obs, u_act, reward_model)
+    U = TransitionBuffer.from_arrays(u_obs, u_act, torch.full((n, OBS), U_MARK), torch.zeros(n), u_rew)
+    data = ComboData(L, U if with_u else None, ProbabilisticEnsemble(OBS + ACT, OBS, ecfg), reward_model,
                      lambda s: torch.zeros(s.shape[:-1], dtype=torch.bool), (-1.0,), (1.0,))
     base = ComboConfig()
     cfg = ComboConfig(sac=base.sac.replace(actor_hidden=(16,), critic_hidden=(16,)), num_repeat=R,
@@ -86,6 +87,13 @@ def test_variant_routing(name):
     for src, sl in slices.items():
         assert set(source_of(batch.obs[sl])) == {src}
         assert sl.stop - sl.start == counts[src]
+    # U's rows carry the variant's rewards: 0 (v2) or R's mean prediction at (s, a) (b2, v3).
+    if "U" in slices:
+        u = slices["U"]
+        sa = torch.cat([batch.obs[u], batch.act[u]], 1)
+        want = torch.zeros(64) if u_rewards == "zero" else trainer.data.reward_model.predict_mean(sa).squeeze(-1)
+        torch.testing.assert_close(batch.rew[u], want)
+        assert u_rewards == "zero" or float(batch.rew[u].std()) > 0  # predictions vary with the action
 
     # Push-down: the states whose sampled actions the critic sees in the conservative term.
     seen = []
@@ -101,6 +109,10 @@ def test_variant_routing(name):
     assert set(srcs) == push_down
     for src in push_down:  # every push-down state of the batch, 3R times each
         assert srcs.count(src) == counts[src] * 3 * R
+    want = torch.cat([batch.obs[slices[s]] for s in v.push_down]).repeat(3 * R, 1)
+    got_rows, got_n = torch.unique(seen[0], dim=0, return_counts=True)
+    want_rows, want_n = torch.unique(want, dim=0, return_counts=True)
+    assert torch.equal(got_rows, want_rows) and torch.equal(got_n, want_n)  # the same multiset of states
 
     # Push-up: the mean of Q(s, a) over the push-up rows of the batch.
     rows = {"L": (128, 1.0), "U": (64, 10.0)}
@@ -111,6 +123,22 @@ def test_variant_routing(name):
     trainer.do_rollout()
     out = trainer.train_step()
     assert all(bool(torch.isfinite(t)) for t in out.values())
+
+
+def test_unlabeled_rewards_per_variant():
+    torch.manual_seed(0)
+    cfg = EnsembleConfig(ensemble_size=2, elites=1, hidden=(8,), weight_decay=(0.0, 0.0))
+    model = ProbabilisticEnsemble(OBS + ACT, 1, cfg)
+    obs, act = torch.randn(10, OBS), torch.randn(10, ACT)
+    pred = model.predict_mean(torch.cat([obs, act], 1)).squeeze(-1)
+    for name in ("b1", "v1"):
+        assert unlabeled_rewards(VARIANTS[name], obs, act, model) is None
+    assert torch.equal(unlabeled_rewards(VARIANTS["v2"], obs, act), torch.zeros(10))  # no model needed
+    for name in ("b2", "v3"):
+        out = unlabeled_rewards(VARIANTS[name], obs, act, model)
+        assert out.shape == (10,) and torch.equal(out, pred)
+        with pytest.raises(ValueError, match=f"variant {name} predicts U's rewards"):
+            unlabeled_rewards(VARIANTS[name], obs, act)
 
 
 @pytest.mark.parametrize("name", ["b2", "v2", "v3"])
