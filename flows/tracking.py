@@ -143,8 +143,10 @@ class Tracker:
 class EpochLogger:
     """Buffers a stage's per-epoch metrics and logs them in batches (every `every` epochs or `seconds`)."""
 
-    def __init__(self, uri: str, experiment: str, run_id: str, every: int = 10, seconds: float = 30.0):
+    def __init__(self, uri: str, experiment: str, run_id: str, every: Optional[int] = None, seconds: float = 30.0):
         self.tracker = Tracker(experiment, uri)
+        # COMBOU_MLFLOW_BATCH_EPOCHS: epochs per logging batch (default 10).
+        every = every or int(os.environ.get("COMBOU_MLFLOW_BATCH_EPOCHS", "10"))
         self.run_id, self.every, self.seconds = run_id, every, seconds
         self.pending: list[dict] = []
         self.last_flush = time.time()

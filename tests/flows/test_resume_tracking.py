@@ -1,0 +1,48 @@
+"""A grid killed (SIGKILL) during COMBO and launched again resumes from the checkpoint, continues the
+same MLflow child run, and ends with every epoch logged exactly once. The killed run's Prefect locks
+do not block the relaunch."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_killed_grid_resumes_without_duplicate_metrics(tmp_path):
+    home = tmp_path / "home"
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "MLFLOW_"))}
+    env.update(COMBOU_HOME=str(home), OMP_NUM_THREADS="1", COMBOU_MLFLOW_BATCH_EPOCHS="1")
+    cmd = [sys.executable, "-m", "flows.cli", "run", "--env", "hopper", "--variant", "b1", "--seed", "0",
+           "--name", "resume", "--quiet", "--set", "combo.epochs=8", "--set", "combo.steps_per_epoch=60"]
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    scratch = home / "scratch" / "train_combo"
+    deadline = time.time() + 600
+    ckpt = None
+    while time.time() < deadline and proc.poll() is None:
+        found = list(scratch.glob("*/checkpoint.pt")) if scratch.exists() else []
+        if found:
+            ckpt = found[0]
+            time.sleep(3)  # let a few epochs land in MLflow too
+            break
+        time.sleep(0.2)
+    assert ckpt is not None and proc.poll() is None, proc.communicate()[0].decode()[-3000:]
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(30)
+    assert not list((home / "artifacts").glob("train_combo/[!.]*"))  # no partial entry
+
+    done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{home / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("resume")
+    runs = client.search_runs([exp.experiment_id], "tags.`combou.role` = 'run'")
+    assert len(runs) == 1  # the killed launch's child run was continued, not duplicated
+    assert runs[0].info.status == "FINISHED"
+    steps = [m.step for m in client.get_metric_history(runs[0].info.run_id, "eval/normalized_score")]
+    assert sorted(steps) == list(range(1, 9))
