@@ -4,7 +4,7 @@ PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
 DEMO_HOME ?= $(CURDIR)/.combou
 
-.PHONY: install demo test bench lint clean
+.PHONY: install demo test bench topology lint clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -31,6 +31,10 @@ bench: install
 	OMP_NUM_THREADS=1 $(PY) bench/combo_step.py
 	$(PY) bench/dynamics.py
 	$(PY) bench/memory.py
+
+# MLflow, Prefect and a 2-worker Dask cluster on 127.0.0.1 until Ctrl-C (docker/README.md).
+topology: install
+	$(PY) -m flows.servers --root $(DEMO_HOME)/topology
 
 clean:
 	rm -rf $(VENV) .combou

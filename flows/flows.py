@@ -23,7 +23,6 @@ configure_environment()
 
 from prefect import flow, task  # noqa: E402
 from prefect.cache_policies import CacheKeyFnPolicy  # noqa: E402
-from prefect.locking.filesystem import FileSystemLockManager  # noqa: E402
 
 from combou_core.envs import short_name  # noqa: E402
 from combou_core.variants import VARIANTS, VariantSpec  # noqa: E402
@@ -31,6 +30,7 @@ from pipeline.config import PipelineConfig, flatten  # noqa: E402
 from pipeline.stages import StageCall, StageContext, plan_run, run_stage  # noqa: E402
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 
+from .locks import ProcessSafeLockManager  # noqa: E402
 from .tracking import EpochLogger, Tracker, tracking_uri  # noqa: E402
 
 log = logging.getLogger("combou")
@@ -76,7 +76,7 @@ def stage_task(call: StageCall, settings: dict) -> dict:
 def _task_for(call: StageCall, home: str):
     results = _results_dir(home)
     policy = CacheKeyFnPolicy(cache_key_fn=_stage_cache_key).configure(
-        key_storage=_results_dir(home, "cache"), lock_manager=FileSystemLockManager(lock_files_directory=Path(home) / "prefect-locks"),
+        key_storage=_results_dir(home, "cache"), lock_manager=ProcessSafeLockManager(lock_files_directory=Path(home) / "prefect-locks"),
         isolation_level="SERIALIZABLE")
     return stage_task.with_options(name=call.stage, task_run_name=f"{call.stage}[{call.label}]",
                                    cache_policy=policy, result_storage=results)
@@ -117,7 +117,7 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     specs = [VARIANTS[v] for v in variants]
     plans = {(e, v.name, s): plan_run(cfg, e, v, s, store) for e in envs for v in specs for s in seeds}
     force_keys = _force_keys(plans, force_stages, force_scope or {}, downstream)
-    task_runner = make_task_runner(runner, workers, address, cfg.run.threads)
+    task_runner = make_task_runner(runner, workers, address, cfg.run.threads, device=cfg.run.device)
     f = grid_flow.with_options(task_runner=task_runner, flow_run_name=f"{name}")
     runs = [list(k) for k in plans]
     return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress)

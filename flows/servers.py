@@ -1,15 +1,36 @@
-"""Servers the project starts: loopback only unless told otherwise."""
+"""Servers the project starts: loopback only unless told otherwise.
+
+`combou ui` runs an MLflow server in the foreground. For the "same topology as the containers, as
+processes on this machine" (docker/README.md), `start_mlflow_server`, `start_prefect_server`,
+`start_dask_scheduler` and `start_dask_worker` start one server each as a subprocess in its own
+session (process group), wait until it answers its health check, and return a `ManagedProcess` whose
+`stop()` ends it and every process under it (SIGTERM to the group, then SIGKILL to what is left)
+within a bounded time. `python -m flows.servers --root DIR` (`make topology`) starts all of them on
+127.0.0.1 and prints the environment a grid needs to use them.
+
+Every wait here is bounded; nothing binds anything but the host it is given (127.0.0.1 by default).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import socket
 import subprocess
 import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Callable, Optional
 
 from .tracking import tracking_uri
 
+LOOPBACK = "127.0.0.1"
 
-def mlflow_server_command(host: str = "127.0.0.1", port: int = 5000, backend_uri: str | None = None,
+
+def mlflow_server_command(host: str = LOOPBACK, port: int = 5000, backend_uri: str | None = None,
                           artifacts: str | None = None) -> list[str]:
     cmd = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", backend_uri or tracking_uri(),
            "--host", host, "--port", str(port), "--workers", "1"]
@@ -18,8 +39,385 @@ def mlflow_server_command(host: str = "127.0.0.1", port: int = 5000, backend_uri
     return cmd
 
 
-def mlflow_ui(host: str = "127.0.0.1", port: int = 5000) -> int:
+def mlflow_ui(host: str = LOOPBACK, port: int = 5000) -> int:
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     cmd = mlflow_server_command(host, port)
     print(f"MLflow UI on http://{host}:{port} (store {tracking_uri()}); Ctrl-C stops it", flush=True)
     return subprocess.call(cmd, env=env)
+
+
+# --- background servers ----------------------------------------------------------------------------
+def free_port(host: str = LOOPBACK) -> int:
+    """A port free on `host` now (another process may still take it before the server binds it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def _bin(name: str) -> str:
+    """A console script of this interpreter's environment (`prefect`, `dask`), else from PATH."""
+    p = Path(sys.executable).parent / name
+    return str(p) if p.exists() else name
+
+
+class ServerError(RuntimeError):
+    pass
+
+
+class ManagedProcess:
+    """One subprocess in its own session (and process group), its output in `log`; it remembers every
+    process seen under it, so `stop` and `living` also cover children that outlive their parent."""
+
+    def __init__(self, name: str, cmd: list[str], env: dict[str, str], log: Path, url: str,
+                 health: Optional[Callable[[], bool]] = None, cwd: Optional[Path] = None):
+        self.name, self.cmd, self.url, self.log = name, cmd, url, Path(log)
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        self._health = health
+        self._log_file = open(self.log, "ab")
+        self.proc = subprocess.Popen(cmd, env=env, cwd=str(cwd) if cwd else None, stdin=subprocess.DEVNULL,
+                                     stdout=self._log_file, stderr=subprocess.STDOUT, start_new_session=True)
+        self.pid = self.proc.pid
+        self._seen: dict[int, float] = {}  # pid -> create time: the server and every descendant seen
+        self.descendants()
+        self._created = self._seen.get(self.pid)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, pid={self.pid}, url={self.url!r})"
+
+    # --- state ---------------------------------------------------------------------------------------
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def descendants(self) -> set[int]:
+        """PIDs of the server and of all processes seen under it so far (refreshed now)."""
+        import psutil
+
+        found = []
+        if self._pid_reused():
+            return set(self._seen)
+        with contextlib.suppress(psutil.Error):
+            root = psutil.Process(self.pid)
+            found = [root, *root.children(recursive=True)]
+        found += self._session_members()
+        for p in found:
+            with contextlib.suppress(psutil.Error):
+                self._seen.setdefault(p.pid, p.create_time())
+        return set(self._seen)
+
+    def _pid_reused(self) -> bool:
+        """Whether our pid now names another process (ours exited and was reaped): then neither its
+        process group nor its session id is ours any more."""
+        import psutil
+
+        if self.proc.returncode is None:  # not reaped: the pid (and so the group and session) is ours
+            return False
+        try:
+            return abs(psutil.Process(self.pid).create_time() - (self._created or 0.0)) > 1e-3
+        except psutil.Error:
+            return False
+
+    def _session_members(self) -> list:
+        """Processes still in the session started for it (orphans re-parented to init included)."""
+        import psutil
+
+        out = []
+        for p in psutil.process_iter():
+            with contextlib.suppress(OSError, psutil.Error):
+                if p.pid != self.pid and os.getsid(p.pid) == self.pid:
+                    out.append(p)
+        return out
+
+    def wait(self, timeout: float, interval: float = 1.0) -> int:
+        """Wait (bounded) for it to exit, noting its descendants meanwhile; its exit code. Past the
+        timeout it is stopped and ServerError raised."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.descendants()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                return self.proc.wait(timeout=interval)
+        self.stop()
+        raise ServerError(f"{self.name} still ran after {timeout:.0f} s; log {self.log}:\n{self.log_tail()}")
+
+    def log_tail(self, n: int = 4000) -> str:
+        try:
+            return self.log.read_bytes()[-n:].decode(errors="replace")
+        except OSError:
+            return ""
+
+    def healthy(self) -> bool:
+        return bool(self._health and self._health())
+
+    def wait_healthy(self, timeout: float = 120.0, interval: float = 0.5) -> "ManagedProcess":
+        """Block until the health check passes; raise (after stopping it) if the server exits or the
+        timeout passes first."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if not self.alive():
+                self.stop()
+                raise ServerError(f"{self.name} exited with code {self.proc.returncode} before it was healthy; "
+                                  f"log {self.log}:\n{self.log_tail()}")
+            self.descendants()
+            if self.healthy():
+                return self
+            time.sleep(interval)
+        self.stop()
+        raise ServerError(f"{self.name} was not healthy at {self.url} after {timeout:.0f} s; log {self.log}:\n"
+                          f"{self.log_tail()}")
+
+    # --- stopping ------------------------------------------------------------------------------------
+    def stop(self, timeout: float = 30.0) -> None:
+        """SIGTERM to the process group and to every descendant seen, wait up to `timeout`, then
+        SIGKILL whatever is left and wait (bounded) until it is gone. Idempotent."""
+        import psutil
+
+        self.descendants()
+        self._signal(signal.SIGTERM)
+        gone_by = time.monotonic() + timeout
+        while time.monotonic() < gone_by and self.living():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=0.2)
+        if self.living():
+            self._signal(signal.SIGKILL)
+            psutil.wait_procs(self._handles(), timeout=10)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=5)  # reap our direct child
+        self._log_file.close()
+
+    def living(self) -> set[int]:
+        """The processes seen under it, or still in its session, that run now (zombies count as gone)."""
+        self.descendants()
+        return {p.pid for p in self._handles() if _running(p)}
+
+    def _handles(self) -> list:
+        """psutil handles of the seen processes that still exist and are the same processes (a pid
+        reused by an unrelated process since is left alone)."""
+        import psutil
+
+        out = []
+        for pid, created in self._seen.items():
+            with contextlib.suppress(psutil.Error):
+                p = psutil.Process(pid)
+                if abs(p.create_time() - created) < 1e-3:
+                    out.append(p)
+        return out
+
+    def _signal(self, sig: int) -> None:
+        # The session started for it has pgid == its pid. Linux never hands out a pid still in use as a
+        # process-group id, so while our child is unreaped, or unless its pid names a new process now,
+        # this reaches only processes of our group (or nothing).
+        if not self._pid_reused():
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.pid, sig)
+        for p in self._handles():
+            with contextlib.suppress(Exception):
+                p.send_signal(sig)
+
+
+ServerProcess = ManagedProcess  # an alias
+
+
+def _running(p) -> bool:
+    import psutil
+
+    try:
+        return p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
+        return False
+
+
+def pid_alive(pid: int) -> bool:
+    """True while `pid` runs (a zombie awaiting its parent's wait counts as gone)."""
+    import psutil
+
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
+        return False
+
+
+def _http_ok(url: str, expect: Optional[bytes] = None, timeout: float = 3.0) -> Callable[[], bool]:
+    def check() -> bool:
+        try:
+            with urllib.request.urlopen(url, timeout=timeout) as r:  # noqa: S310 - our own loopback server
+                body = r.read()
+                return r.status == 200 and (expect is None or expect in body)
+        except (urllib.error.URLError, OSError, ValueError):
+            return False
+    return check
+
+
+def _tcp_open(host: str, port: int) -> Callable[[], bool]:
+    def check() -> bool:
+        with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=2):
+            return True
+        return False
+    return check
+
+
+def _quiet_env(extra: Optional[dict[str, str]] = None) -> dict[str, str]:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **(extra or {})}
+    return env
+
+
+def start_mlflow_server(root: Path, host: str = LOOPBACK, port: Optional[int] = None,
+                        backend_uri: Optional[str] = None, artifacts: Optional[str] = None,
+                        timeout: float = 180.0, wait: bool = True) -> ManagedProcess:
+    """An MLflow tracking server: sqlite backend `root/mlflow.db` unless `backend_uri`, artifacts served
+    by the server (proxied) from `root/mlartifacts` unless `artifacts`; one worker and no job runner
+    (fastest to start, and it leaves no orphan process behind)."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    port = port or free_port(host)
+    backend = backend_uri or f"sqlite:///{root / 'mlflow.db'}"
+    dest = artifacts or str(root / "mlartifacts")
+    cmd = mlflow_server_command(host, port, backend, dest) + ["--serve-artifacts"]
+    env = _quiet_env({"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "GIT_PYTHON_REFRESH": "quiet"})
+    env.pop("MLFLOW_TRACKING_URI", None)
+    url = f"http://{host}:{port}"
+    srv = ManagedProcess("mlflow", cmd, env, root / "mlflow-server.log", url, _http_ok(f"{url}/health", b"OK"), cwd=root)
+    return srv.wait_healthy(timeout) if wait else srv
+
+
+def start_prefect_server(root: Path, host: str = LOOPBACK, port: Optional[int] = None,
+                         database_url: Optional[str] = None, ui: bool = False, timeout: float = 180.0,
+                         wait: bool = True) -> ManagedProcess:
+    """A Prefect API server with its own PREFECT_HOME (`root`, sqlite database there unless
+    `database_url`), analytics off; the UI only if asked (it is slow to start)."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    port = port or free_port(host)
+    url = f"http://{host}:{port}"
+    env = _quiet_env({"PREFECT_HOME": str(root), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+                      "PREFECT_SERVER_UI_ENABLED": "true" if ui else "false",
+                      "PREFECT_UI_API_URL": f"{url}/api", "PREFECT_LOGGING_LEVEL": "WARNING"})
+    for var in ("PREFECT_API_URL", "PREFECT_PROFILES_PATH"):
+        env.pop(var, None)
+    if database_url:
+        env["PREFECT_API_DATABASE_CONNECTION_URL"] = database_url
+    cmd = [_bin("prefect"), "server", "start", "--host", host, "--port", str(port), "--analytics-off",
+           "--ui" if ui else "--no-ui"]
+    srv = ManagedProcess("prefect", cmd, env, root / "prefect-server.log", f"{url}/api",
+                        _http_ok(f"{url}/api/health", b"true"), cwd=root)
+    return srv.wait_healthy(timeout) if wait else srv
+
+
+def start_dask_scheduler(root: Path, host: str = LOOPBACK, port: Optional[int] = None,
+                         timeout: float = 120.0, wait: bool = True) -> ManagedProcess:
+    """`dask scheduler` on host:port, no dashboard; its HTTP routes (health, metrics) on a free port of
+    the same host (by default they bind :8787 on every interface, even with --no-dashboard)."""
+    port = port or free_port(host)
+    cmd = [_bin("dask"), "scheduler", "--host", host, "--port", str(port), "--no-dashboard",
+           "--dashboard-address", f"{host}:0"]
+    srv = ManagedProcess("dask-scheduler", cmd, _quiet_env(), Path(root) / "dask-scheduler.log",
+                        f"tcp://{host}:{port}", _tcp_open(host, port), cwd=Path(root))
+    return srv.wait_healthy(timeout) if wait else srv
+
+
+def start_dask_worker(root: Path, scheduler: str, name: str = "worker-0", host: str = LOOPBACK, threads: int = 1,
+                      resources: Optional[dict[str, float]] = None, env: Optional[dict[str, str]] = None,
+                      timeout: float = 120.0, wait: bool = True) -> ManagedProcess:
+    """One `dask worker` process with one thread (one stage at a time), torch/BLAS at `threads` threads,
+    and optional resources (`{"GPU": 1}` for a worker that owns one GPU: pin it with CUDA_VISIBLE_DEVICES
+    in `env`). Healthy once the scheduler lists it."""
+    extra = {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), **(env or {})}
+    cmd = [_bin("dask"), "worker", scheduler, "--name", name, "--host", host, "--nthreads", "1",
+           "--nworkers", "1", "--no-dashboard", "--dashboard-address", f"{host}:0", "--no-nanny"]
+    if resources:
+        cmd += ["--resources", " ".join(f"{k}={v}" for k, v in resources.items())]
+    srv = ManagedProcess(f"dask-{name}", cmd, _quiet_env(extra), Path(root) / f"dask-{name}.log", scheduler,
+                        _worker_registered(scheduler, name), cwd=Path(root))
+    return srv.wait_healthy(timeout) if wait else srv
+
+
+def _worker_registered(scheduler: str, name: str) -> Callable[[], bool]:
+    def check() -> bool:
+        from distributed import Client
+
+        try:
+            with Client(scheduler, timeout=5, set_as_default=False) as c:
+                return any(w.get("name") == name for w in c.scheduler_info()["workers"].values())
+        except (OSError, TimeoutError):
+            return False
+    return check
+
+
+def wait_all(procs: list[ManagedProcess], timeout: float, interval: float = 0.5) -> list[int]:
+    """Wait (bounded) for processes running at once, noting their descendants meanwhile; their exit
+    codes. Past the timeout every one still running is stopped and ServerError raised."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        running = [p for p in procs if p.alive()]
+        if not running:
+            return [int(p.proc.returncode) for p in procs]
+        for p in running:
+            p.descendants()
+        time.sleep(interval)
+    late = [p for p in procs if p.alive()]
+    for p in late:
+        p.stop()
+    raise ServerError(f"still running after {timeout:.0f} s: {', '.join(p.name for p in late)}")
+
+
+def stop_all(servers: list[ManagedProcess], timeout: float = 30.0) -> None:
+    """Stop servers in reverse start order (workers before their scheduler)."""
+    for s in reversed(servers):
+        s.stop(timeout)
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    """`python -m flows.servers --root DIR`: MLflow, Prefect, a Dask scheduler and N workers on loopback,
+    until Ctrl-C."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m flows.servers", description=main.__doc__)
+    p.add_argument("--root", default=".combou/topology", help="server state (databases, logs)")
+    p.add_argument("--host", default=LOOPBACK)
+    p.add_argument("--mlflow-port", type=int, default=5000)
+    p.add_argument("--prefect-port", type=int, default=4200)
+    p.add_argument("--dask-port", type=int, default=8786)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per Dask worker")
+    args = p.parse_args(argv)
+    root = Path(args.root).resolve()
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    # Ctrl-C even when started in the background (which ignores SIGINT), and `kill` too: both stop all.
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
+    servers: list[ManagedProcess] = []
+    try:
+        print(f"starting MLflow, Prefect and Dask under {root} (logs there) ...", flush=True)
+        ml = start_mlflow_server(root / "mlflow", args.host, args.mlflow_port, wait=False)
+        pf = start_prefect_server(root / "prefect", args.host, args.prefect_port, ui=True, wait=False)
+        servers += [ml, pf]
+        sch = start_dask_scheduler(root / "dask", args.host, args.dask_port)
+        servers.append(sch)
+        clients = {"PREFECT_API_URL": pf.url, "MLFLOW_TRACKING_URI": ml.url}
+        for i in range(args.workers):
+            servers.append(start_dask_worker(root / "dask", sch.url, f"worker-{i}", args.host, args.threads,
+                                             env=clients))
+        ml.wait_healthy(180)
+        pf.wait_healthy(180)
+        base = pf.url.removesuffix("/api")
+        print(f"\nMLflow  {ml.url}\nPrefect {base}\nDask    {sch.url} ({args.workers} workers)\n\n"
+              f"export MLFLOW_TRACKING_URI={ml.url} PREFECT_API_URL={pf.url}\n"
+              f"combou grid --envs hopper --variants all --runner dask --address {sch.url}\n\n"
+              f"Ctrl-C stops them all.", flush=True)
+        while all(s.alive() for s in servers):
+            time.sleep(1)
+        dead = [s for s in servers if not s.alive()]
+        print(f"error: {dead[0].name} exited; log {dead[0].log}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 0
+    except ServerError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    finally:
+        stop_all(servers)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -41,6 +41,7 @@ from combou_core.variants import VariantSpec
 from .config import PipelineConfig
 from .dataset import DATA_FILE, DATASET_STAGE, Dataset, find_dataset_artifact, read_dataset, write_dataset
 from .expert import expert_paths
+from .remote import mirror_from_env
 from .store import Artifact, ArtifactStore, artifact_key, file_digest
 
 log = logging.getLogger("combou")
@@ -150,7 +151,9 @@ def _compute_ensemble(target: str, name: str):
         torch.manual_seed(c["seed"])  # the initial weights are part of the experiment, not of process history
         model = ProbabilisticEnsemble(x.shape[1], y.shape[1], EnsembleConfig.from_dict(c["model"])).to(ctx.device)
         history: list[dict] = []
-        for m in train_ensemble(model, x, y, src, seed=c["seed"], checkpoint=scratch / "checkpoint.pt", name=name):
+        epochs = _progress(lambda: train_ensemble(model, x, y, src, seed=c["seed"], checkpoint=scratch / "checkpoint.pt",
+                                                  name=name), model.cfg.max_epochs, 0, f"{name} {call.label}", ctx.progress)
+        for m in epochs:  # the bar's total is max_epochs; early stopping ends it sooner
             history.append(m)
             ctx.report(call.stage, m)
         last = history[-1] if history else {}
@@ -222,8 +225,10 @@ def _progress(run, total: int, done: int, desc: str, enabled: bool):
     try:
         for m in run():
             bar.update(1)
-            if "eval/normalized_score" in m:
-                bar.set_postfix(score=f"{m['eval/normalized_score']:.1f}")
+            shown = {k.split("/")[-1]: m[k] for k in ("eval/normalized_score", "dynamics/holdout_mse",
+                                                       "reward/holdout_mse") if k in m}
+            if shown:
+                bar.set_postfix({k: f"{v:.3g}" for k, v in shown.items()})
             yield m
     finally:
         bar.close()
@@ -355,8 +360,9 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
     """Compute `call` (its inputs must be in the store) or find it cached. `force` recomputes it."""
     store, t0 = ctx.store, time.time()
     key = call.key
+    remote = mirror_from_env(store)  # COMBOU_REMOTE: an optional object-store mirror of the store
     if call.fixed_key:
-        art = store.get(call.stage, key)
+        art = store.get(call.stage, key) or (remote.pull(call.stage, key) if remote else None)
         if art is None:
             raise CombouError(f"{call.stage} {key} is missing from the store {store.root}")
         return StageResult(call.stage, key, str(art.path), True, 0.0, art.metrics)
@@ -365,15 +371,20 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
         if art is not None and force:
             store.discard(call.stage, key)
             art = None
+        if art is None and remote and not force:
+            art = remote.pull(call.stage, key)
         if art is not None:
             return StageResult(call.stage, key, str(art.path), True, time.time() - t0, art.metrics)
         inputs = {}
         for name, c in call.inputs:
-            a = store.get(c.stage, c.key)
+            a = store.get(c.stage, c.key) or (remote.pull(c.stage, c.key) if remote else None)
             if a is None:
                 raise CombouError(f"{call.stage} {call.label}: input {name} ({c.stage} {c.key}) is not in the store")
             inputs[name] = a
         torch.set_num_threads(ctx.threads)
+        # Every stage starts from a seed of its own key: results never depend on what ran before in
+        # the worker (thread, process, Dask or Ray), only on the stage's config and inputs.
+        torch.manual_seed(int(key[:15], 16))
         scratch = store.scratch_dir(call.stage, key)
         manifest = {"version": STAGES[call.stage].version, "config": call.config, "name": call.label,
                     "inputs": {n: c.key for n, c in call.inputs}, "versions": _versions()}
@@ -384,6 +395,8 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
         store.clear_scratch(call.stage, key)
         art = store.get(call.stage, key)
         assert art is not None
+        if remote:
+            remote.push(call.stage, key)
         return StageResult(call.stage, key, str(art.path), False, time.time() - t0, metrics)
 
 

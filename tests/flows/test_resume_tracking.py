@@ -18,7 +18,9 @@ def test_killed_grid_resumes_without_duplicate_metrics(tmp_path):
     env.update(COMBOU_HOME=str(home), OMP_NUM_THREADS="1", COMBOU_MLFLOW_BATCH_EPOCHS="1")
     cmd = [sys.executable, "-m", "flows.cli", "run", "--env", "hopper", "--variant", "b1", "--seed", "0",
            "--name", "resume", "--quiet", "--set", "combo.epochs=8", "--set", "combo.steps_per_epoch=60"]
-    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    # Its own session: the kill takes the whole process group, the embedded Prefect server included.
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
     scratch = home / "scratch" / "train_combo"
     deadline = time.time() + 600
     ckpt = None
@@ -30,7 +32,7 @@ def test_killed_grid_resumes_without_duplicate_metrics(tmp_path):
             break
         time.sleep(0.2)
     assert ckpt is not None and proc.poll() is None, proc.communicate()[0].decode()[-3000:]
-    proc.send_signal(signal.SIGKILL)
+    os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(30)
     assert not list((home / "artifacts").glob("train_combo/[!.]*"))  # no partial entry
 
