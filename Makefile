@@ -4,7 +4,7 @@ PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
 DEMO_HOME ?= $(CURDIR)/.combou
 
-.PHONY: install demo test bench topology lint clean
+.PHONY: install demo test bench bench-d3rlpy topology lint clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -27,10 +27,18 @@ demo: install
 test: install
 	OMP_NUM_THREADS=1 $(VENV)/bin/pytest -q --durations=15
 
+export OMP_WAIT_POLICY := PASSIVE
+
 bench: install
-	OMP_NUM_THREADS=1 $(PY) bench/combo_step.py
+	$(PY) bench/combo_step.py
 	$(PY) bench/dynamics.py
 	$(PY) bench/memory.py
+	OMP_NUM_THREADS=1 $(PY) bench/overhead.py
+
+# d3rlpy 1.1.1 in its own venv (bench/.venv-d3rlpy; never a project dependency), raced A/B/A/B.
+bench-d3rlpy: install
+	bash bench/setup_d3rlpy.sh
+	$(PY) bench/compare_d3rlpy.py
 
 # MLflow, Prefect and a 2-worker Dask cluster on 127.0.0.1 until Ctrl-C (docker/README.md).
 topology: install

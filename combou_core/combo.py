@@ -25,7 +25,7 @@ import torch
 
 from .buffers import TransitionBuffer
 from .checkpoint import DivergenceError, atomic_save, check_finite, rng_state, safe_load, set_rng_state
-from .config import ComboConfig
+from .config import ComboConfig, ConfigError
 from .dynamics import ProbabilisticEnsemble
 from .envs import TerminationFn
 from .evaluation import evaluate
@@ -87,6 +87,11 @@ class ComboTrainer:
         self.resumed_from: Optional[int] = None
         if self.checkpoint and self.checkpoint.exists():
             self._load(safe_load(self.checkpoint, map_location=self.device))
+        self._graph: Optional[_StepGraph] = None
+        if cfg.cuda_graphs:
+            if self.device.type != "cuda":
+                raise ConfigError(f"ComboConfig.cuda_graphs: needs a CUDA device, got {self.device}")
+            self._graph = _StepGraph(self._eager_step, self._graph_key, self.agent)
 
     # --- the batch and the conservative term ------------------------------------------------------
     def sample_batch(self) -> tuple[Batch, dict[str, slice]]:
@@ -107,8 +112,9 @@ class ComboTrainer:
         n = obs.shape[0]
         with torch.no_grad():
             obs_rep = obs.repeat_interleave(R, 0)
-            # π(·|s) and π(·|s') samples in one actor pass.
-            acts, logps = self.agent.actor(torch.cat([obs_rep, next_obs.repeat_interleave(R, 0)]))
+            # π(·|s) and π(·|s') samples in one actor pass over the 2n distinct states, R draws each
+            # (the trunk does not run on the R-fold repeated rows).
+            acts, logps = self.agent.actor(torch.cat([obs, next_obs]), repeat=R)
             rand = self.low + (self.high - self.low) * torch.rand(n * R, self.low.shape[0], device=self.device)
             all_act = torch.cat([rand, acts])  # [uniform | π(s) | π(s')], each n·R rows
             correction = torch.cat([self.log_uniform_density.expand(n * R), logps])
@@ -124,8 +130,18 @@ class ComboTrainer:
                       "q/push_down": push_down.detach().mean(), "q/push_up": push_up.detach().mean()}
 
     def train_step(self) -> dict[str, torch.Tensor]:
+        if self._graph is not None:
+            return self._graph.step()
+        return self._eager_step()
+
+    def _eager_step(self) -> dict[str, torch.Tensor]:
         batch, slices = self.sample_batch()
         return self.agent.update(batch, lambda q: self.conservative_loss(batch, slices, q))
+
+    def _graph_key(self) -> tuple[int, ...]:
+        # The buffer sizes are the bounds of the index draws, baked into a captured graph.
+        bufs = {"L": self.data.labeled, "U": self.data.unlabeled, "model": self.model_buffer}
+        return tuple(bufs[s].size for s in self.counts)  # type: ignore[union-attr]
 
     def do_rollout(self) -> dict[str, float]:
         r = self.cfg.rollout
@@ -198,3 +214,55 @@ class ComboTrainer:
         for name, p in self.agent.named_parameters():
             if not bool(torch.isfinite(p).all()):
                 raise DivergenceError(f"combo diverged at epoch {self.epoch}: parameter {name} is not finite")
+
+
+class _StepGraph:
+    """One training step captured as a CUDA graph (ComboConfig.cuda_graphs) and replayed.
+
+    Every call is exactly one training step: the first `warmup` calls after a (re)capture is due run
+    eagerly on a side stream (as capture requires), the next captures the step and replays it. The
+    graph is recaptured when `key()` changes (the buffer sizes that bound the index draws). Optimizers
+    are switched to capturable mode with tensor learning rates, so the cosine schedule's updates reach
+    the replayed graph. Returned metrics are copies (the graph's outputs are overwritten by each replay).
+    """
+
+    def __init__(self, step_fn: Callable[[], dict[str, torch.Tensor]], key: Callable[[], tuple],
+                 agent, warmup: int = 3):
+        self.step_fn, self.key, self.warmup = step_fn, key, warmup
+        self.graph: Optional[torch.cuda.CUDAGraph] = None
+        self.graph_key: Optional[tuple] = None
+        self.outputs: dict[str, torch.Tensor] = {}
+        self.pending = 0  # eager warm-up steps run since a capture became due
+        self.captures = 0
+        device = next(agent.parameters()).device
+        for opt in (agent.actor_opt, agent.critic_opt, agent.alpha_opt):
+            for group in opt.param_groups:
+                group["capturable"] = True
+                if not isinstance(group["lr"], torch.Tensor):
+                    group["lr"] = torch.tensor(float(group["lr"]), device=device)
+            for state in opt.state.values():  # steps restored from a checkpoint may sit on the CPU
+                if "step" in state and isinstance(state["step"], torch.Tensor):
+                    state["step"] = state["step"].to(device)
+
+    def step(self) -> dict[str, torch.Tensor]:
+        key = self.key()
+        if self.graph is not None and key == self.graph_key:
+            self.graph.replay()
+            return {k: v.clone() for k, v in self.outputs.items()}
+        if self.pending < self.warmup:  # warm up (a real training step) on a side stream
+            self.graph = None
+            self.pending += 1
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                out = self.step_fn()
+            torch.cuda.current_stream().wait_stream(side)
+            return out
+        self.pending = 0
+        self.graph, self.graph_key = torch.cuda.CUDAGraph(), key
+        with torch.cuda.graph(self.graph):
+            self.outputs = self.step_fn()
+        self.captures += 1
+        self.graph.replay()  # capture records without running: this replay is the step itself
+        return {k: v.clone() for k, v in self.outputs.items()}
+

@@ -209,11 +209,18 @@ class ComboConfig(ConfigBase):
     """Epochs between checkpoints (when a checkpoint path is given)."""
     max_abs_q: float = 1e6
     """Divergence guard: |Q| above this (or any non-finite value) stops training."""
+    cuda_graphs: bool = False
+    """Capture the gradient step (batch sampling, critics, actor, alpha, target update) once as a CUDA
+    graph and replay it, removing the per-kernel launch cost; recaptured when a buffer's size changes.
+    Needs a CUDA device (the trainer refuses it on CPU). Same math as the eager step; the random
+    draws differ from an eager run's (graph-safe RNG offsets)."""
 
     def __post_init__(self):
         _non_negative(self, "cql_weight", "eval_episodes")
         _positive(self, "temperature", "num_repeat", "epochs", "steps_per_epoch", "eval_every",
                   "checkpoint_every", "max_abs_q")
+        _require(isinstance(self.cuda_graphs, bool), "ComboConfig.cuda_graphs",
+                 f"must be true or false, got {self.cuda_graphs!r}")
 
 
 @dataclass(frozen=True)

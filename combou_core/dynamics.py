@@ -22,7 +22,7 @@ from torch.nn import functional as F
 
 from .checkpoint import atomic_save, check_finite, rng_state, safe_load, set_rng_state
 from .config import EnsembleConfig
-from .nets import EnsembleMLP
+from .nets import EnsembleMLP, make_adam
 
 
 class ProbabilisticEnsemble(nn.Module):
@@ -41,9 +41,10 @@ class ProbabilisticEnsemble(nn.Module):
         self.in_mean.copy_(x.mean(0))
         self.in_std.copy_(x.std(0).clamp_min(1e-6))
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x: (B, in) or (E, B, in) raw inputs -> mean, logvar of shape (E, B, out)."""
-        out = self.net((x - self.in_mean) / self.in_std)
+    def forward(self, x: torch.Tensor, members: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (B, in) or (E, B, in) raw inputs -> mean, logvar of shape (E, B, out). With `members`
+        (indices), only those members run: x (B, in) or (len(members), B, in), outputs (len(members), B, out)."""
+        out = self.net((x - self.in_mean) / self.in_std, members)
         mean, logvar = out.split(self.out_dim, dim=-1)
         logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
@@ -51,18 +52,33 @@ class ProbabilisticEnsemble(nn.Module):
 
     @torch.no_grad()
     def sample(self, x: torch.Tensor) -> torch.Tensor:
-        """One draw per row from a uniformly chosen elite member's Gaussian: (B, out)."""
-        mean, logvar = self(x)
+        """One draw per row from a uniformly chosen elite member's Gaussian: (B, out).
+
+        Each row goes through its chosen member only (rows grouped by member, the groups padded to the
+        largest and run as one batched pass over the elites): ~1/E of the work of running every
+        member on every row. Same draws as computing all members and picking one."""
         b = x.shape[0]
-        member = self.elites[torch.randint(len(self.elites), (b,), device=x.device)]
-        rows = torch.arange(b, device=x.device)
-        m, lv = mean[member, rows], logvar[member, rows]
+        k = torch.randint(len(self.elites), (b,), device=x.device)  # which elite serves each row
+        order = torch.argsort(k, stable=True)
+        counts = torch.bincount(k, minlength=len(self.elites))
+        starts = torch.cumsum(counts, 0) - counts
+        k_sorted = k[order]
+        pos = torch.arange(b, device=x.device) - starts[k_sorted]  # row's slot within its group
+        width = int(counts.max()) if b else 0
+        slots = order.new_zeros(len(self.elites), width)  # padding slots reuse row 0 (results dropped)
+        slots[k_sorted, pos] = order
+        mean_g, logvar_g = self(x[slots], members=self.elites)  # (n_elites, width, out)
+        m = torch.empty(b, self.out_dim, dtype=x.dtype, device=x.device)
+        lv = torch.empty_like(m)
+        m[order] = mean_g[k_sorted, pos]
+        lv[order] = logvar_g[k_sorted, pos]
         return m + (0.5 * lv).exp() * torch.randn_like(m)
 
     @torch.no_grad()
     def predict_mean(self, x: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
-        """Mean prediction averaged over the elites, in chunks (for labeling large datasets): (B, out)."""
-        outs = [self(x[i:i + chunk])[0][self.elites].mean(0) for i in range(0, x.shape[0], chunk)]
+        """Mean prediction averaged over the elites (only they run), in chunks (for labeling large
+        datasets): (B, out)."""
+        outs = [self(x[i:i + chunk], members=self.elites)[0].mean(0) for i in range(0, x.shape[0], chunk)]
         return torch.cat(outs) if outs else x.new_zeros(0, self.out_dim)
 
     def decay_loss(self) -> torch.Tensor:
@@ -144,7 +160,7 @@ def train_ensemble(
     epoch_size = cfg.epoch_size or sum(s.x.shape[0] for s in sources)
     steps = math.ceil(epoch_size / B)
     counts = _split_counts(B, weights)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = make_adam(model.parameters(), cfg.lr)
 
     def holdout() -> torch.Tensor:
         per = [model.member_mse(s.x_hold, s.y_hold) if s.x_hold.shape[0] else None for s in sources]

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from .config import SACConfig
-from .nets import CriticEnsemble, TanhGaussianActor, soft_update
+from .nets import CriticEnsemble, TanhGaussianActor, make_adam, soft_update
 
 
 class Batch(NamedTuple):
@@ -37,9 +37,9 @@ class SAC(nn.Module):
         self.log_alpha = nn.Parameter(torch.tensor(float(cfg.init_alpha)).log())
         self.target_entropy = float(cfg.target_entropy if cfg.target_entropy is not None else -act_dim)
         self.to(device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.actor_opt = make_adam(self.actor.parameters(), cfg.actor_lr)
+        self.critic_opt = make_adam(self.critic.parameters(), cfg.critic_lr)
+        self.alpha_opt = make_adam([self.log_alpha], cfg.alpha_lr)
 
     @property
     def alpha(self) -> torch.Tensor:

@@ -42,8 +42,8 @@ class StateCritic(nn.Module):
 class StateActor(nn.Module):
     """Actions 0 with log π = s[1]: the π(s) and π(s') corrections are the states' second coordinate."""
 
-    def forward(self, obs):
-        return torch.zeros(obs.shape[0], 1), obs[:, 1].clone()
+    def forward(self, obs, repeat=1):
+        return torch.zeros(obs.shape[0] * repeat, 1), obs[:, 1].repeat_interleave(repeat)
 
 
 @pytest.mark.parametrize("temperature", [1.0, 0.5])

@@ -1,0 +1,297 @@
+"""Milliseconds per COMBO gradient step (ComboTrainer.train_step: critics with the conservative term,
+actor, entropy, target update) on synthetic Hopper-shaped data, against this CPU's FLOP floor.
+
+For every config and thread count (each thread count in its own subprocess):
+  * ms per step (median of rounds) and steps/s;
+  * the step's FLOPs counted analytically from the layer sizes, and checked with
+    torch.utils.flop_counter.FlopCounterMode over one real step;
+  * the floor: the time torch.mm / torch.bmm take for exactly the GEMMs of the step (every shape,
+    forward and backward layouts), measured in the same process between the timing rounds;
+    matmul_gflops = flops / floor; floor_ratio = step time / floor (paired per round, median).
+
+Configs: paper (ComboConfig() defaults, variant b1: push-down on the 128 model rows), paper_v3 (v3:
+192 push-down rows, model + U), d3rlpy (d3rlpy 1.1.1's COMBO defaults: 256x256 nets, b1, 10 samples).
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/combo_step.py                  # all configs, 1 and 2 threads
+    .venv/bin/python bench/combo_step.py --threads 1 --configs paper --rounds 5
+    .venv/bin/python bench/combo_step.py --ab                              # before/after (legacy step) A/B
+    (with bench/.venv-d3rlpy present, the d3rlpy config is also raced against d3rlpy 1.1.1, alternating)
+    .venv/bin/python bench/combo_step.py --worker --threads 1 --configs d3rlpy --steps 20 --rounds 1 --no-flops
+                                                                      # one JSON line (used by compare_d3rlpy.py)
+The last line printed is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+CONFIGS = ("paper", "paper_v3", "d3rlpy")
+
+
+def build_trainer(name: str, seed: int = 0, n_labeled: int = 10_000, n_unlabeled: int = 100_000,
+                  model_rows: int = 250_000):
+    import torch
+
+    from benchlib import ACT_DIM, OBS_DIM, synthetic_arrays
+    from combou_core.buffers import TransitionBuffer
+    from combou_core.combo import ComboData, ComboTrainer
+    from combou_core.config import ComboConfig, EnsembleConfig
+    from combou_core.dynamics import ProbabilisticEnsemble
+    from combou_core.variants import VARIANTS
+
+    cfg = ComboConfig()
+    variant = VARIANTS["b1"]
+    if name == "paper_v3":
+        variant = VARIANTS["v3"]
+    elif name == "d3rlpy":
+        cfg = cfg.replace(sac=cfg.sac.replace(actor_hidden=(256, 256), critic_hidden=(256, 256)))
+    elif name != "paper":
+        raise SystemExit(f"unknown config {name}")
+    la, ua, ma = (synthetic_arrays(n, seed=i) for i, n in enumerate((n_labeled, n_unlabeled, model_rows)))
+    L = TransitionBuffer.from_arrays(la["obs"], la["act"], la["next_obs"], la["done"], la["rew"])
+    U = TransitionBuffer.from_arrays(ua["obs"], ua["act"], ua["next_obs"], ua["done"], ua["rew"])
+    tiny = EnsembleConfig(ensemble_size=1, elites=1, hidden=(8,), weight_decay=(0.0, 0.0))
+    dyn = ProbabilisticEnsemble(OBS_DIM + ACT_DIM, OBS_DIM, tiny)
+    rew = ProbabilisticEnsemble(OBS_DIM + ACT_DIM, 1, tiny)
+    data = ComboData(L, U, dyn, rew, lambda o: torch.zeros(o.shape[0], dtype=torch.bool),
+                     (-1.0,) * ACT_DIM, (1.0,) * ACT_DIM)
+    tr = ComboTrainer(data, cfg, variant, None, seed=seed)
+    tr.model_buffer.add(ma["obs"], ma["act"], ma["rew"], ma["next_obs"], ma["done"])
+    return tr
+
+
+def step_gemms(tr) -> list[tuple]:
+    """Every matmul of one train_step, from the layer sizes (see benchlib.linear_gemms)."""
+    from benchlib import linear_gemms
+
+    cfg = tr.cfg
+    s = cfg.sac
+    obs, act = tr.agent.obs_dim, tr.agent.act_dim
+    B, R, E = s.batch_size, cfg.num_repeat, s.num_critics
+    n = sum(tr.counts[src] for src in tr.variant.push_down)
+    ad = [obs, *s.actor_hidden, 2 * act]
+    cd = [obs + act, *s.critic_hidden, 1]
+    g = []
+    g += linear_gemms("actor.target", ad, B, 1)                      # π(s') for the TD target, no grad
+    g += linear_gemms("actor.cons", ad, 2 * n, 1)  # π(s), π(s') for the 2n distinct states (R draws each), no grad
+    g += linear_gemms("target_critic", cd, B, E)                     # Q_targ(s', a'), no grad
+    g += linear_gemms("critic.td", cd, B, E, grad_w=True, grad_in=True)       # Q(s, a) of the batch
+    g += linear_gemms("critic.cons", cd, 3 * n * R, E, grad_w=True, grad_in=True)  # 3R samples per state
+    g += linear_gemms("actor.loss", ad, B, 1, grad_w=True, grad_in=True)      # π(s) with grad
+    g += linear_gemms("critic.actor_loss", cd, B, E, grad_in=True, grad_in_first=True)  # dQ/da only
+    return g
+
+
+def count_flops_once(tr, step_fn) -> int:
+    """FlopCounterMode over one real step. It knows mm/addmm/bmm/baddbmm; matrix-vector products (the
+    critics' one-unit Q head runs as mv on CPU) are added here with the same 2·M·K rule."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    aten = torch.ops.aten
+
+    def mv_flop(a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
+        return 2 * a_shape[0] * a_shape[1]
+
+    def addmv_flop(self_shape, a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
+        return 2 * a_shape[0] * a_shape[1]
+
+    with FlopCounterMode(display=False, custom_mapping={aten.mv: mv_flop, aten.addmv: addmv_flop}) as fc:
+        step_fn()
+    return int(fc.get_total_flops())
+
+
+def head_dw_unneeded(tr) -> int:
+    s = tr.cfg.sac
+    return 2 * s.num_critics * s.batch_size * s.critic_hidden[-1]
+
+
+def head_dx_flops(tr) -> int:
+    """The Q head's input gradients: an outer product done as a broadcast multiply on CPU (not a
+    matmul, so FlopCounterMode does not see it); the analytic total counts it as 2·M·N·1."""
+    from benchlib import gemm_flops
+
+    return sum(gemm_flops(g) for g in step_gemms(tr) if g[0].startswith("critic") and g[6] == "nt" and g[4] == 1)
+
+
+def worker(args) -> dict:
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from benchlib import GemmTimer, big_mm_gflops, busy_others, gemm_flops, load_note, median
+
+    out = {"threads": args.threads, "torch": torch.__version__, "load_start": load_note(),
+           "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
+           "busy_procs_start": busy_others(), "configs": {}}
+    for name in args.configs:
+        tr = build_trainer(name)
+        if args.impl == "legacy":
+            import legacy_step
+
+            legacy_step.legacy_optimizers(tr)
+            step = lambda: legacy_step.train_step(tr)  # noqa: E731
+        else:
+            step = tr.train_step
+        gemms = step_gemms(tr)
+        analytic = sum(gemm_flops(g) for g in gemms)
+        # The floor's rate: the step's main GEMMs (hidden x hidden layers, ~97% of its FLOPs), forward
+        # and both backward layouts, timed with torch.mm / torch.bmm; the narrow layers do not lower it.
+        main = [g for g in gemms if min(g[3:6]) >= 64]
+        for _ in range(args.warmup):
+            step()
+        counted = None if args.no_flops else count_flops_once(tr, step)
+        timer = None if args.no_flops else GemmTimer(main)
+        times, floors, rates = [], [], []
+        for _ in range(args.rounds):
+            if timer:
+                m = timer.measure()
+                floors.append(m["floor_s"])
+                rates.append(m["gflops"])
+            t0 = time.perf_counter()
+            for _ in range(args.steps):
+                step()
+            times.append((time.perf_counter() - t0) / args.steps)
+        if timer:  # one more floor after the last round so each round sits between two measurements
+            m = timer.measure()
+            floors.append(m["floor_s"])
+            rates.append(m["gflops"])
+        floors = [analytic / (r * 1e9) for r in rates]  # floor = the step's FLOPs / the main-shape rate
+        per_round = [t / (0.5 * (floors[i] + floors[i + 1])) for i, t in enumerate(times)] if timer else []
+        rec = {
+            "ms_per_step": 1e3 * median(times), "ms_per_step_min": 1e3 * min(times),
+            "ms_rounds": [round(1e3 * t, 2) for t in times],
+            "steps_per_s": 1.0 / median(times),
+            "flops_analytic": analytic, "flops_counted": counted,
+            # counted = analytic - the head's dx (a broadcast multiply, not seen) + the head's dW in the
+            # actor-loss pass (a custom autograd Function cannot tell it is not needed; discarded).
+            "flops_check": None if counted is None else {
+                "head_dx_as_mul": head_dx_flops(tr), "head_dw_unneeded": head_dw_unneeded(tr),
+                "equal": counted == analytic - head_dx_flops(tr) + head_dw_unneeded(tr),
+                "main_gemm_share": sum(gemm_flops(g) for g in main) / analytic},
+            "push_down_rows": sum(tr.counts[s] for s in tr.variant.push_down),
+        }
+        if timer:
+            rec.update({
+                "floor_ms": 1e3 * median(floors), "matmul_gflops": median(rates),
+                "floor_ratio": median(per_round), "floor_ratio_rounds": [round(x, 3) for x in per_round],
+                "per_shape_gflops": {k: round(v, 1) for k, v in m["per_shape_gflops"].items()},
+                "big_mm_gflops_1024": big_mm_gflops(),
+            })
+        out["configs"][name] = rec
+    out["load_end"] = load_note()
+    out["busy_procs_end"] = busy_others()
+    return out
+
+
+def ab(args) -> dict:
+    """Legacy (pre-optimisation) step vs the current one, same process, alternating blocks of steps."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    import legacy_step
+    from benchlib import load_note, median
+
+    res = {"threads": args.threads, "load": load_note(), "configs": {}}
+    for name in args.configs:
+        old, new = build_trainer(name), build_trainer(name)
+        legacy_step.legacy_optimizers(old)
+        fns = {"legacy": lambda: legacy_step.train_step(old), "current": new.train_step}
+        for f in fns.values():
+            for _ in range(args.warmup):
+                f()
+        t = {k: [] for k in fns}
+        for _ in range(args.rounds):
+            for k, f in fns.items():
+                t0 = time.perf_counter()
+                for _ in range(args.steps):
+                    f()
+                t[k].append((time.perf_counter() - t0) / args.steps)
+        ratios = [a / b for a, b in zip(t["legacy"], t["current"])]
+        res["configs"][name] = {"legacy_ms": 1e3 * median(t["legacy"]), "current_ms": 1e3 * median(t["current"]),
+                                "speedup": median(ratios), "speedup_rounds": [round(r, 3) for r in ratios]}
+    return res
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=CONFIGS)
+    p.add_argument("--steps", type=int, default=10, help="steps per timing round")
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--impl", choices=("current", "legacy"), default="current")
+    p.add_argument("--no-flops", action="store_true", help="skip the FLOP count and the floor (timing only)")
+    p.add_argument("--ab", action="store_true", help="alternate the legacy and current step in one process")
+    p.add_argument("--d3rlpy-rounds", type=int, default=4,
+                   help="alternating rounds against d3rlpy 1.1.1 (needs bench/.venv-d3rlpy; 0 skips)")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args()
+
+    if args.worker or args.ab:
+        args.threads = args.threads[0]
+        print(json.dumps(ab(args) if args.ab else worker(args)))
+        return
+
+    results = {}
+    for t in args.threads:
+        cmd = [sys.executable, __file__, "--worker", "--threads", str(t), "--configs", *args.configs,
+               "--steps", str(args.steps), "--rounds", str(args.rounds), "--warmup", str(args.warmup),
+               "--impl", args.impl] + (["--no-flops"] if args.no_flops else [])
+        env = dict(os.environ, OMP_NUM_THREADS=str(t))
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        if proc.returncode:
+            sys.stderr.write(proc.stderr)
+            raise SystemExit(f"worker for {t} thread(s) failed")
+        results[t] = json.loads(proc.stdout.strip().splitlines()[-1])
+
+    print(f"COMBO train_step, impl={args.impl}, torch {results[args.threads[0]]['torch']}, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'default')}; "
+          f"{args.rounds} rounds x {args.steps} steps; machine: "
+          + "; ".join(f"{t} thr: {r['load_start']}, busy procs {r['busy_procs_start']}" for t, r in results.items()))
+    hdr = f"{'config':9} {'thr':>3} {'ms/step':>8} {'steps/s':>8} {'GFLOP':>7} {'counted':>7} {'mm GF/s':>8} {'floor ms':>8} {'ratio':>6}"
+    print(hdr)
+    print("-" * len(hdr))
+    for t, r in results.items():
+        for name, c in r["configs"].items():
+            cnt = f"{c['flops_counted'] / 1e9:7.3f}" if c["flops_counted"] else "      -"
+            print(f"{name:9} {t:>3} {c['ms_per_step']:8.1f} {c['steps_per_s']:8.2f} {c['flops_analytic'] / 1e9:7.3f} "
+                  f"{cnt} {c.get('matmul_gflops', float('nan')):8.1f} {c.get('floor_ms', float('nan')):8.1f} "
+                  f"{c.get('floor_ratio', float('nan')):6.3f}")
+    d3 = {}
+    if args.d3rlpy_rounds and "d3rlpy" in args.configs:
+        import compare_d3rlpy
+
+        if compare_d3rlpy.available():
+            for t in args.threads:
+                d3[str(t)] = r = compare_d3rlpy.compare(t, args.d3rlpy_rounds, args.steps)
+                print(f"vs d3rlpy 1.1.1 at its settings, {t} thread(s), alternating A/B x {args.d3rlpy_rounds}: "
+                      f"ours {r['ours_ms']:.1f} ms, d3rlpy {r['d3rlpy_ms']:.1f} ms -> {r['ratio_vs_d3rlpy']:.2f}x "
+                      f"(rounds {r['ratio_rounds']}); matmul {r['matmul_gflops']:.1f} GFLOP/s")
+        else:
+            print("d3rlpy comparison skipped: bench/.venv-d3rlpy missing (bash bench/setup_d3rlpy.sh)")
+    first = results[args.threads[0]]
+    top_name = "paper" if "paper" in first["configs"] else next(iter(first["configs"]))
+    top = first["configs"][top_name]
+    first_d3 = d3.get(str(args.threads[0]))
+    summary = {
+        "config": top_name, "threads": args.threads[0], "ms_per_step": top["ms_per_step"],
+        "floor_ratio": top.get("floor_ratio"), "matmul_gflops": top.get("matmul_gflops"),
+        "flops": top["flops_analytic"], "flops_counted": top["flops_counted"],
+        "ratio_vs_d3rlpy": first_d3["ratio_vs_d3rlpy"] if first_d3 else None,
+        "by_threads": {str(t): r for t, r in results.items()},
+        "vs_d3rlpy": d3 or None,
+    }
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
