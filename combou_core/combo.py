@@ -26,6 +26,7 @@ import torch
 from .buffers import TransitionBuffer
 from .checkpoint import DivergenceError, atomic_save, check_finite, rng_state, safe_load, set_rng_state
 from .config import ComboConfig, ConfigError
+from .errors import CombouError
 from .dynamics import ProbabilisticEnsemble
 from .envs import TerminationFn
 from .evaluation import evaluate
@@ -67,7 +68,7 @@ class ComboTrainer:
         L = data.labeled
         if "U" in variant.batch_fractions or "U" in variant.rollout_starts:
             if data.unlabeled is None:
-                raise ValueError(f"variant {variant.name} needs unlabeled data")
+                raise CombouError(f"variant {variant.name} needs unlabeled data (U), but none was given")
         torch.manual_seed(seed)
         self.agent = SAC(L.obs_dim, L.act_dim, data.action_low, data.action_high, cfg.sac, self.device)
         self.counts = batch_counts(variant.batch_fractions, cfg.sac.batch_size)
