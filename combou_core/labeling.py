@@ -10,13 +10,19 @@ from .dynamics import ProbabilisticEnsemble
 from .variants import VariantSpec
 
 
+def rewards_for(mode: str, obs: torch.Tensor, act: torch.Tensor,
+                reward_model: Optional[ProbabilisticEnsemble] = None, who: str = "") -> Optional[torch.Tensor]:
+    """(N,) rewards for U's transitions under `mode` ('none', 'zero', 'predicted'); None for 'none'."""
+    if mode == "none":
+        return None
+    if mode == "zero":
+        return torch.zeros(obs.shape[0], device=obs.device)
+    if reward_model is None:
+        raise ValueError(f"{who or 'labeling'} predicts U's rewards but no reward model was given")
+    return reward_model.predict_mean(torch.cat([obs, act], -1)).squeeze(-1)
+
+
 def unlabeled_rewards(variant: VariantSpec, obs: torch.Tensor, act: torch.Tensor,
                       reward_model: Optional[ProbabilisticEnsemble] = None) -> Optional[torch.Tensor]:
     """(N,) rewards for U's transitions, or None when the variant keeps U out of the critic's data."""
-    if variant.u_rewards == "none":
-        return None
-    if variant.u_rewards == "zero":
-        return torch.zeros(obs.shape[0], device=obs.device)
-    if reward_model is None:
-        raise ValueError(f"variant {variant.name} predicts U's rewards but no reward model was given")
-    return reward_model.predict_mean(torch.cat([obs, act], -1)).squeeze(-1)
+    return rewards_for(variant.u_rewards, obs, act, reward_model, who=f"variant {variant.name}")

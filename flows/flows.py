@@ -231,8 +231,8 @@ def _finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: 
     final = json.loads(ev.file("eval.json").read_text())
     last_epoch = int(history[-1]["epoch"]) if history else 0
     tracker.log_metrics(run_id, final, step=last_epoch)
-    for stage, key in (("train_combo", "train_combo"), ("train_dynamics", "train_dynamics"), ("train_reward", "train_reward")):
-        tracker.client.set_tag(run_id, f"artifact.{stage}", calls[key].key)
+    for stage in ("train_combo", "train_dynamics", "train_reward"):
+        tracker.client.set_tag(run_id, f"artifact.{stage}", calls[stage].key)
     if not tracker.client.list_artifacts(run_id, "models"):
         tracker.log_artifact(run_id, combo.file("policy.pt"), "models")
         for stage, fname in (("train_dynamics", "dynamics.pt"), ("train_reward", "reward.pt")):

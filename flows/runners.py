@@ -98,6 +98,23 @@ def make_task_runner(kind: str, workers: int = 1, address: Optional[str] = None,
     return cls(init_kwargs={**init, "num_cpus": workers * threads}, gpu=gpu)
 
 
+class _GpuFlag:
+    """The `gpu` setting both engine runners carry; Prefect duplicates and compares runners, so the
+    flag must survive `duplicate()` and count in `==`."""
+
+    def __init__(self, *args, gpu: bool = False, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.gpu = gpu
+
+    def duplicate(self):  # the flow engine runs a duplicate: keep our settings
+        new = super().duplicate()
+        new.gpu = self.gpu
+        return new
+
+    def __eq__(self, other: object) -> bool:
+        return super().__eq__(other) and getattr(other, "gpu", None) == self.gpu
+
+
 _CLASSES: dict[str, type] = {}
 
 
@@ -111,20 +128,10 @@ def dask_runner_class() -> type:
     except ImportError:
         raise CombouError("the dask runner needs the extra: pip install -e .[dask]") from None
 
-    class CombouDaskTaskRunner(DaskTaskRunner):
-        def __init__(self, *args, gpu: bool = False, **kwargs):
+    class CombouDaskTaskRunner(_GpuFlag, DaskTaskRunner):
+        def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
-            self.gpu = gpu
             self._gpu_ok: Optional[bool] = None
-
-        def duplicate(self):  # the flow engine runs a duplicate: keep our settings
-            new = super().duplicate()
-            new.gpu = self.gpu
-            return new
-
-        def __eq__(self, other: object) -> bool:
-            return super().__eq__(other) and getattr(other, "gpu", None) == self.gpu
-
 
         def _cluster_has_gpus(self) -> bool:
             if self._gpu_ok is None:
@@ -157,20 +164,7 @@ def ray_runner_class() -> type:
     except ImportError:
         raise CombouError("the ray runner needs the extra: pip install -e .[ray]") from None
 
-    class CombouRayTaskRunner(RayTaskRunner):
-        def __init__(self, *args, gpu: bool = False, **kwargs):
-            super().__init__(*args, **kwargs)
-            self.gpu = gpu
-
-        def duplicate(self):
-            new = super().duplicate()
-            new.gpu = self.gpu
-            return new
-
-        def __eq__(self, other: object) -> bool:
-            return super().__eq__(other) and getattr(other, "gpu", None) == self.gpu
-
-
+    class CombouRayTaskRunner(_GpuFlag, RayTaskRunner):
         def submit(self, task, parameters, wait_for=None, dependencies=None):
             if self.gpu and needs_gpu(parameters):
                 # RayTaskRunner.submit reads the remote options of the current context.

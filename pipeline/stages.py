@@ -34,7 +34,7 @@ from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
 from combou_core.envs import REF_RETURNS, env_spec, resolve_env_id, short_name, termination_fn
 from combou_core.errors import CombouError
 from combou_core.evaluation import evaluate
-from combou_core.labeling import unlabeled_rewards
+from combou_core.labeling import rewards_for
 from combou_core.nets import TanhGaussianActor
 from combou_core.variants import VariantSpec
 
@@ -165,25 +165,16 @@ def _compute_ensemble(target: str, name: str):
 
 
 def compute_label(call, inputs, out, ctx, scratch) -> dict:
-    from combou_core.variants import VariantSpec as VS
-
     c = call.config
     _, U = _split_data(inputs["split"])
     rm = ProbabilisticEnsemble.load(inputs["reward"].file("reward.pt"), ctx.device)
-    spec = VS.from_dict({**_LABEL_SPEC, "u_rewards": c["u_rewards"]})
     obs = torch.as_tensor(U.observations, device=ctx.device)
     act = torch.as_tensor(U.actions, device=ctx.device)
-    r = unlabeled_rewards(spec, obs, act, rm)
+    r = rewards_for(c["u_rewards"], obs, act, rm, who="label_unlabeled")
     assert r is not None
     rewards = r.cpu().numpy().astype(np.float32)
     np.save(out / "rewards.npy", rewards, allow_pickle=False)
     return {"label/reward_mean": float(rewards.mean()), "label/reward_std": float(rewards.std())}
-
-
-# label_unlabeled only needs u_rewards; the rest is a placeholder routing that passes validation.
-_LABEL_SPEC = {"name": "label", "dynamics_data": ["L", "U"], "reward_data": ["L"],
-               "critic_batch": {"L": 0.5, "U": 0.25, "model": 0.25}, "push_down": ["model"], "push_up": ["L"],
-               "rollout_starts": ["L"]}
 
 
 def compute_combo(call, inputs, out, ctx, scratch) -> dict:

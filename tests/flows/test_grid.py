@@ -1,5 +1,6 @@
 """The smoke grid end to end: stages, caching, MLflow structure, stage reruns, report, bad input."""
 
+import json
 import logging
 import time
 
@@ -72,8 +73,13 @@ def test_changing_cql_weight_reruns_only_combo_and_evaluation(first_grid):
     assert computed == ["evaluate", "train_combo"]
 
 
+def _created(home, stage):
+    return {m.parent.name: json.loads(m.read_text())["created"]
+            for m in (home / "artifacts" / stage).glob("*/manifest.json")}
+
+
 def test_stage_force_reruns_only_that_stage_then_downstream(first_grid, home, capsys):
-    dyn_dir = next((home / "artifacts" / "train_dynamics").iterdir())
+    dyn_before = _created(home, "train_dynamics")
     assert main(["stage", "train_dynamics", "--env", "hopper", "--variant", "v3", "--seed", "0", "--force",
                  "--quiet"]) == 0
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("train_dynamics")]
@@ -82,7 +88,9 @@ def test_stage_force_reruns_only_that_stage_then_downstream(first_grid, home, ca
                  "--downstream", "--name", "t-grid", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "stages: 3 computed" in out  # dynamics, v3's COMBO and its evaluation
-    assert dyn_dir.exists() or True
+    dyn_after = _created(home, "train_dynamics")
+    assert dyn_after.keys() == dyn_before.keys()
+    assert sum(dyn_after[k] != dyn_before[k] for k in dyn_before) == 1  # only P[L+U]; b1's P[L] untouched
 
 
 def test_report_writes_table_and_png(first_grid, home):

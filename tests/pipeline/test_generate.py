@@ -82,8 +82,7 @@ def test_expert_bookkeeping_matches_recomputation(tiny_expert):
 
 def test_expert_data_return_matches_card():
     """Data from the shipped expert has a mean return within 10% of its card's sampled return."""
-    if not (SHIPPED_DIR / "hopper.pt").exists():
-        pytest.skip("shipped expert pipeline/experts/hopper.pt not trained yet")
+    assert (SHIPPED_DIR / "hopper.pt").exists(), "the shipped Hopper expert is missing from pipeline/experts"
     from pipeline.expert import load_expert
 
     _, card = load_expert("hopper")
