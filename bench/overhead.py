@@ -4,8 +4,9 @@ Measures, in one process:
   * the cpu-profile COMBO stage itself for a few epochs (run_stage, no Prefect, no MLflow), giving
     seconds per epoch, from which the full stage (cpu profile: 40 epochs) is extrapolated;
   * MLflow: logging one epoch's metrics through the same EpochLogger path the flows use;
-  * Prefect: the embedded server's start and one stage task's orchestration (submit -> result for a
-    cached stage, i.e. everything but the stage's own compute).
+  * Prefect: two whole launches (`flows.flows.grid`) of the same run with every stage cached: the
+    launch's API server start, the flow, its tasks and the MLflow run setup, i.e. everything but the
+    stages' own compute (the first in a fresh home, so it also creates the Prefect and MLflow databases).
 Prints a table and a JSON line last. Usage: OMP_NUM_THREADS=1 .venv/bin/python bench/overhead.py [--epochs 2]
 """
 
@@ -63,27 +64,34 @@ def main() -> None:
     logger.flush()
     mlflow_s = time.time() - t0
 
-    # Prefect: server start + one task's orchestration around a cached stage.
-    from flows.flows import stage_flow
+    # Prefect (+ MLflow's run setup): whole launches of this run with every stage cached, i.e. everything
+    # a launch costs beyond its stages' compute: its API server's start, the flow and its tasks, the
+    # MLflow parent and child runs. The first launch also creates the Prefect and MLflow databases of
+    # this fresh home; the second finds them.
+    from combou_core.envs import resolve_env_id
+    from flows.flows import grid
 
-    t0 = time.time()
-    stage_flow(calls=[calls["train_combo"]], force_keys=[], progress=False)
-    first_flow_s = time.time() - t0
-    t0 = time.time()
-    stage_flow(calls=[calls["train_combo"]], force_keys=[], progress=False)
-    flow_s = time.time() - t0
-    tasks_per_run = len({c.key for c in calls["evaluate"].walk()})
-    prefect_s = first_flow_s + flow_s / len(list(calls["train_combo"].walk())) * tasks_per_run
+    run_stage(calls["evaluate"], ctx)  # the launches below then find every stage cached
+    launches = []
+    for _ in range(2):
+        t0 = time.time()
+        out = grid(cfg, [resolve_env_id("hopper")], ["v3"], [0], name="overhead-grid", progress=False)
+        launches.append(time.time() - t0)
+        assert all(st["how"] == "cached" for st in out.stages), out.stages
+    prefect_s = launches[0]
 
     share = (mlflow_s + prefect_s) / full_stage_s
     rows = [("cpu-profile COMBO epoch (measured)", per_epoch), ("full stage, 40 epochs (extrapolated)", full_stage_s),
-            ("MLflow: 40 epochs logged one by one", mlflow_s), ("Prefect: first flow incl. server start", first_flow_s),
-            ("Prefect: later flow of cached stages", flow_s)]
+            ("MLflow: 40 epochs logged one by one", mlflow_s),
+            ("launch, all stages cached, fresh home", launches[0]), ("launch, all stages cached, again", launches[1])]
     for name, v in rows:
         print(f"{name:42s} {v:9.2f} s")
-    print(f"Prefect + MLflow share of a cpu-profile COMBO stage: {100 * share:.2f}%")
+    print(f"Prefect + MLflow share of a cpu-profile COMBO stage: {100 * share:.2f}% "
+          f"(first launch in a fresh home; {100 * (mlflow_s + launches[1]) / full_stage_s:.2f}% for a later one)")
     print(json.dumps({"stage_epoch_s": per_epoch, "full_stage_s": full_stage_s, "mlflow_s": mlflow_s,
-                      "prefect_s": prefect_s, "overhead_share": share, "threads": 1}))
+                      "launch_fresh_s": launches[0], "launch_again_s": launches[1], "prefect_s": prefect_s,
+                      "overhead_share": share, "overhead_share_again": (mlflow_s + launches[1]) / full_stage_s,
+                      "threads": 1}))
 
 
 if __name__ == "__main__":

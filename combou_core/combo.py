@@ -148,7 +148,7 @@ class ComboTrainer:
         r = self.cfg.rollout
         idx = torch.randint(self.start_obs.shape[0], (r.start_states,), device=self.device)
         out, stats = rollout(self.start_obs[idx], self.agent.actor, self.data.dynamics, self.data.reward_model,
-                             self.data.terminated, r.horizon)
+                             self.data.terminated, r.horizon, r.reward)
         self.model_buffer.add(*out)
         return stats
 

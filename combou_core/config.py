@@ -176,9 +176,18 @@ class RolloutConfig(ConfigBase):
     """Gradient steps between rollout rounds."""
     retain: int = 5
     """Rounds the model buffer keeps (capacity = start_states · horizon · retain)."""
+    reward: str = "sample"
+    """Model rewards: "sample" draws from a uniformly chosen elite of R, as the reference COMBO/MOPO
+    models do for their joint (reward, Δs) output; "elite_mean" averages R's elites' means (less
+    variance, but every elite runs on every row: elites× the reward model's rollout cost)."""
 
     def __post_init__(self):
         _positive(self, "start_states", "horizon", "every", "retain")
+        _require(self.reward in REWARD_ESTIMATES, "RolloutConfig.reward",
+                 f"must be one of {list(REWARD_ESTIMATES)}, got {self.reward!r}")
+
+
+REWARD_ESTIMATES = ("sample", "elite_mean")
 
 
 @dataclass(frozen=True)

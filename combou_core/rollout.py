@@ -1,6 +1,6 @@
 """Branched model rollouts: from real start states, h steps of the learned dynamics under the current
-policy, a random elite per sample and step, rewards from the reward model, terminated branches dropped.
-Everything is batched tensors; no per-transition Python objects."""
+policy, a random elite per sample and step, rewards from the reward model (by default a random elite
+too), terminated branches dropped. Everything is batched tensors; no per-transition Python objects."""
 
 from __future__ import annotations
 
@@ -20,8 +20,10 @@ def rollout(
     reward_model: ProbabilisticEnsemble,
     terminated: TerminationFn,
     horizon: int,
+    reward: str = "sample",
 ) -> tuple[Batch, dict[str, float]]:
-    """All transitions of the rollout, concatenated; a branch stops after the step that terminates it."""
+    """All transitions of the rollout, concatenated; a branch stops after the step that terminates it.
+    `reward` is `RolloutConfig.reward`: a draw from a random elite of R, or the mean over its elites."""
     obs = start_obs
     chunks: list[Batch] = []
     lengths = torch.zeros((), device=obs.device)
@@ -31,7 +33,7 @@ def rollout(
         act, _ = actor(obs)
         sa = torch.cat([obs, act], -1)
         next_obs = obs + dynamics.sample(sa)
-        rew = reward_model.predict_mean(sa).squeeze(-1)
+        rew = (reward_model.sample(sa) if reward == "sample" else reward_model.predict_mean(sa)).squeeze(-1)
         done = terminated(next_obs)
         chunks.append(Batch(obs, act, rew, next_obs, done.float()))
         lengths += obs.shape[0]

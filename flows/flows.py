@@ -9,6 +9,7 @@ manager, and the store's own file lock underneath).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -31,6 +32,7 @@ from pipeline.stages import StageCall, StageContext, plan_run, run_stage  # noqa
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 
 from .locks import ProcessSafeLockManager  # noqa: E402
+from .servers import flow_api_server  # noqa: E402
 from .tracking import EpochLogger, Tracker, tracking_uri  # noqa: E402
 
 log = logging.getLogger("combou")
@@ -120,7 +122,19 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     task_runner = make_task_runner(runner, workers, address, cfg.run.threads, device=cfg.run.device)
     f = grid_flow.with_options(task_runner=task_runner, flow_run_name=f"{name}")
     runs = [list(k) for k in plans]
-    return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress)
+    with _flow_api(lambda: Tracker(name)):  # MLflow's import and store setup while the API boots
+        return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress)
+
+
+@contextlib.contextmanager
+def _flow_api(meanwhile=None):
+    """Everything has been validated: start this launch's Prefect API server (unless PREFECT_API_URL
+    names one), do `meanwhile` while it boots, and run the block against it."""
+    with flow_api_server() as api:
+        if meanwhile is not None:
+            meanwhile()
+        with api.ready() if api else contextlib.nullcontext():
+            yield
 
 
 def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: bool) -> set[str]:
@@ -278,5 +292,6 @@ def rerun_stages(cfg: PipelineConfig, envs: list[str], variants: list[str], seed
         from combou_core.errors import CombouError
 
         raise CombouError(f"stage {stage} is not part of these runs (label_unlabeled runs for b2 and v3 only)")
-    results = stage_flow(calls=list(targets.values()), force_keys=sorted(targets), progress=progress)
+    with _flow_api():
+        results = stage_flow(calls=list(targets.values()), force_keys=sorted(targets), progress=progress)
     return [r for r in results if r["key"] in targets]

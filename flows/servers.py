@@ -216,6 +216,15 @@ class ManagedProcess:
 ServerProcess = ManagedProcess  # an alias
 
 
+def _term_when_parent_dies() -> None:
+    """In the child, before exec: SIGTERM it when the process that started it dies (even by SIGKILL),
+    so a server that belongs to one CLI launch never outlives it. Linux only; elsewhere a no-op."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def _running(p) -> bool:
     import psutil
 
@@ -421,3 +430,107 @@ def main(argv: Optional[list[str]] = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# --- the Prefect API server of one launch ----------------------------------------------------------
+class FlowAPIServer:
+    """The Prefect API server that one `grid` / `stage` launch runs its flows against, when
+    PREFECT_API_URL names none: the same server Prefect would start itself (uvicorn over
+    `prefect.server.api.server:create_app`, no UI, sqlite under PREFECT_HOME, loopback), but started by
+    us, so that the launch can do other work while it boots (~8-11 s here, mostly its imports) and so
+    that this process never imports the server package (~2.7 s). `ready()` waits for it and points
+    Prefect at it; `stop()` ends it. It runs in its own process group (one process: uvicorn without
+    workers) and is SIGTERMed if the launching process dies, even by SIGKILL."""
+
+    def __init__(self, home: Optional[Path] = None, host: str = LOOPBACK):
+        import importlib.util
+
+        home = Path(home or os.environ["PREFECT_HOME"])
+        home.mkdir(parents=True, exist_ok=True)
+        spec = importlib.util.find_spec("prefect")
+        assert spec is not None and spec.submodule_search_locations, "prefect is not installed"
+        app_dir = str(Path(list(spec.submodule_search_locations)[0]).parent)
+        port = free_port(host)
+        self.url = f"http://{host}:{port}/api"
+        self._healthy = _http_ok(f"{self.url}/health", b"true")
+        self.log = home / "api-server.log"
+        cmd = [sys.executable, "-m", "uvicorn", "--app-dir", app_dir, "--factory",
+               "prefect.server.api.server:create_app", "--host", host, "--port", str(port),
+               "--log-level", "error", "--lifespan", "on"]
+        env = _quiet_env({"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1", "PREFECT__SERVER_FINAL": "1"})
+        with open(self.log, "ab") as log:
+            self.proc = subprocess.Popen(cmd, env=env, cwd=str(home), stdin=subprocess.DEVNULL, stdout=log,
+                                         stderr=subprocess.STDOUT, start_new_session=True,
+                                         preexec_fn=_term_when_parent_dies)
+
+    def _log_tail(self, n: int = 2000) -> str:
+        try:
+            return self.log.read_bytes()[-n:].decode(errors="replace")
+        except OSError:
+            return ""
+
+    def wait_healthy(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while not self._healthy():
+            if self.proc.poll() is not None:
+                raise ServerError(f"the Prefect API server exited with code {self.proc.returncode}; "
+                                  f"log {self.log}:\n{self._log_tail()}")
+            if time.monotonic() > deadline:
+                self.stop()
+                raise ServerError(f"the Prefect API server did not answer at {self.url} within {timeout:.0f} s "
+                                  "(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS)")
+            time.sleep(0.1)
+
+    @contextlib.contextmanager
+    def ready(self):
+        """Wait (bounded by PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS) until it answers, then run
+        the block with Prefect's API URL set to it (in the environment too, for spawned workers)."""
+        from prefect.settings import PREFECT_API_URL, temporary_settings
+
+        self.wait_healthy(float(os.environ.get("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "300")))
+        before = os.environ.get("PREFECT_API_URL")
+        os.environ["PREFECT_API_URL"] = self.url
+        try:
+            with temporary_settings({PREFECT_API_URL: self.url}):
+                try:
+                    yield self
+                finally:
+                    _drain_prefect_workers()
+        finally:
+            if before is None:
+                os.environ.pop("PREFECT_API_URL", None)
+            else:
+                os.environ["PREFECT_API_URL"] = before
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """SIGTERM to its process group, SIGKILL after `timeout`; idempotent."""
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            if self.proc.poll() is not None:
+                return
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.proc.pid, sig)  # its own session: the group id is its pid
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=timeout)
+
+
+def _drain_prefect_workers(timeout: float = 30.0) -> None:
+    """Prefect sends a flow's events and logs from background workers bound to the API URL; they must
+    have sent everything before that server stops (else they retry against a closed port at exit)."""
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+
+    for worker in (EventsWorker, APILogWorker):
+        worker.drain_all(timeout=timeout, at_exit=False)
+
+
+@contextlib.contextmanager
+def flow_api_server(home: Optional[Path] = None):
+    """A `FlowAPIServer` for the block, booting from now on; None when PREFECT_API_URL names a server."""
+    if os.environ.get("PREFECT_API_URL"):
+        yield None
+        return
+    server = FlowAPIServer(home)
+    try:
+        yield server
+    finally:
+        server.stop()

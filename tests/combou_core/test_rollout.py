@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch import nn
 
@@ -18,8 +19,13 @@ class StepModel:
 
 
 class RewardModel:
+    """A "draw" is 10·s[0] + 1, the elite mean 10·s[0]: the two reward estimates are told apart."""
+
+    def sample(self, sa):
+        return sa[:, :1] * 10 + 1
+
     def predict_mean(self, sa):
-        return sa[:, :1] * 10  # r = 10·s[0]
+        return sa[:, :1] * 10
 
 
 class ZeroActor(nn.Module):
@@ -35,11 +41,24 @@ def test_rollout_follows_the_model_and_drops_terminated_branches():
     assert stats["rollout/mean_length"] == 10 / 4
     torch.testing.assert_close(out.next_obs[:, 0], out.obs[:, 0] + 1)
     torch.testing.assert_close(out.next_obs[:, 1], out.obs[:, 1])
-    torch.testing.assert_close(out.rew, out.obs[:, 0] * 10)
+    torch.testing.assert_close(out.rew, out.obs[:, 0] * 10 + 1)  # by default a draw from R
     assert torch.equal(out.done.bool(), out.next_obs[:, 0] >= 3)
     assert int(out.done.sum()) == 3  # each terminated branch has exactly one terminal transition
     assert not bool((out.obs[:, 0] >= 3).any())  # no transition starts from a terminal state
     assert stats["rollout/reward_mean"] == float(out.rew.mean())
+
+
+def test_rollout_reward_elite_mean_uses_the_mean_prediction():
+    start = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    out, _ = rollout(start, ZeroActor(), StepModel(), RewardModel(), lambda s: s[:, 0] >= 3, horizon=4,
+                     reward="elite_mean")
+    torch.testing.assert_close(out.rew, out.obs[:, 0] * 10)
+
+
+def test_rollout_reward_setting_is_validated():
+    from combou_core.config import ConfigError, RolloutConfig
+    with pytest.raises(ConfigError, match=r"RolloutConfig.reward: must be one of \['sample', 'elite_mean'\], got 'mode'"):
+        RolloutConfig(reward="mode")
 
 
 def test_rollout_stops_when_every_branch_has_terminated():
@@ -61,3 +80,4 @@ def test_rollout_with_the_real_ensembles(pendulum_combo_data):
     assert bool(((out.act >= -3) & (out.act <= 3)).all())
     # The reward model learned r = 1 on the expert data (every logged step was alive).
     assert abs(float(d.reward_model.predict_mean(torch.cat([d.labeled.obs, d.labeled.act], 1)).mean()) - 1) < 0.01
+    assert abs(float(out.rew.mean()) - 1) < 0.05  # the rollout's rewards are draws from that model
