@@ -166,6 +166,9 @@ class EnsembleConfig(ConfigBase):
             _positive(self, "epoch_size")
 
 
+REWARD_ESTIMATES = ("sample", "elite_mean")  # RolloutConfig.reward
+
+
 @dataclass(frozen=True)
 class RolloutConfig(ConfigBase):
     start_states: int = 50_000
@@ -185,9 +188,6 @@ class RolloutConfig(ConfigBase):
         _positive(self, "start_states", "horizon", "every", "retain")
         _require(self.reward in REWARD_ESTIMATES, "RolloutConfig.reward",
                  f"must be one of {list(REWARD_ESTIMATES)}, got {self.reward!r}")
-
-
-REWARD_ESTIMATES = ("sample", "elite_mean")
 
 
 @dataclass(frozen=True)

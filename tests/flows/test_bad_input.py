@@ -26,6 +26,8 @@ CASES = [
     ("not-a-bool", ["grid", "--set", "combo.sac.deterministic_backup=1"], "expected true or false"),
     ("fraction-out-of-range", ["grid", "--set", "dynamics.labeled_fraction=1.5"], "labeled_fraction: must be in (0, 1)"),
     ("gamma-out-of-range", ["grid", "--set", "combo.sac.gamma=1.5"], "SACConfig.gamma: must be in [0, 1]"),
+    ("unknown-rollout-reward", ["grid", "--set", "combo.rollout.reward=mode"],
+     "RolloutConfig.reward: must be one of ['sample', 'elite_mean'], got 'mode'"),
     ("elites-above-members", ["grid", "--set", "dynamics.elites=9"], "elites: must be <= ensemble_size"),
     ("decay-per-layer", ["grid", "--set", "dynamics.hidden=[64]"], "weight_decay: needs 2 values"),
     ("zero-size", ["grid", "--set", "data.n_labeled=0"], "DataConfig.n_labeled: must be > 0"),
