@@ -15,6 +15,8 @@ configure_environment()
 from combou_core.errors import CombouError  # noqa: E402
 from combou_core.variants import VARIANTS  # noqa: E402
 
+from .servers import ServerError  # noqa: E402
+
 STAGE_NAMES = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "evaluate")
 
 
@@ -194,6 +196,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     except CombouError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except ServerError as e:  # not the input's fault: exit 1
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("error: interrupted; rerun the same command to resume from the last checkpoint", file=sys.stderr)
         return 130

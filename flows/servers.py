@@ -61,7 +61,7 @@ def _bin(name: str) -> str:
 
 
 class ServerError(RuntimeError):
-    pass
+    """A server we started did not come up (the CLI prints it as one `error:` line, exit 1)."""
 
 
 class ManagedProcess:
@@ -449,36 +449,38 @@ class FlowAPIServer:
         home.mkdir(parents=True, exist_ok=True)
         spec = importlib.util.find_spec("prefect")
         assert spec is not None and spec.submodule_search_locations, "prefect is not installed"
-        app_dir = str(Path(list(spec.submodule_search_locations)[0]).parent)
-        port = free_port(host)
-        self.url = f"http://{host}:{port}/api"
+        self.home, self.host, self.log = home, host, home / "api-server.log"
+        self._app_dir = str(Path(list(spec.submodule_search_locations)[0]).parent)
+        self._spawn()
+
+    def _spawn(self) -> None:
+        port = free_port(self.host)  # free now; if another process takes it first, `wait_healthy` respawns
+        self.url = f"http://{self.host}:{port}/api"
         self._healthy = _http_ok(f"{self.url}/health", b"true")
-        self.log = home / "api-server.log"
-        cmd = [sys.executable, "-m", "uvicorn", "--app-dir", app_dir, "--factory",
-               "prefect.server.api.server:create_app", "--host", host, "--port", str(port),
+        cmd = [sys.executable, "-m", "uvicorn", "--app-dir", self._app_dir, "--factory",
+               "prefect.server.api.server:create_app", "--host", self.host, "--port", str(port),
                "--log-level", "error", "--lifespan", "on"]
         env = _quiet_env({"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1", "PREFECT__SERVER_FINAL": "1"})
         with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen(cmd, env=env, cwd=str(home), stdin=subprocess.DEVNULL, stdout=log,
+            self.proc = subprocess.Popen(cmd, env=env, cwd=str(self.home), stdin=subprocess.DEVNULL, stdout=log,
                                          stderr=subprocess.STDOUT, start_new_session=True,
                                          preexec_fn=_term_when_parent_dies)
 
-    def _log_tail(self, n: int = 2000) -> str:
-        try:
-            return self.log.read_bytes()[-n:].decode(errors="replace")
-        except OSError:
-            return ""
-
-    def wait_healthy(self, timeout: float) -> None:
+    def wait_healthy(self, timeout: float, spawns: int = 3) -> None:
+        """Until it answers its health check; a server that exits first (say, its port was taken in
+        the meantime) is started again on another port, `spawns` times in all."""
         deadline = time.monotonic() + timeout
         while not self._healthy():
             if self.proc.poll() is not None:
-                raise ServerError(f"the Prefect API server exited with code {self.proc.returncode}; "
-                                  f"log {self.log}:\n{self._log_tail()}")
-            if time.monotonic() > deadline:
+                spawns -= 1
+                if spawns <= 0:
+                    raise ServerError(f"the Prefect API server exited with code {self.proc.returncode}; "
+                                      f"see {self.log}")
+                self._spawn()
+            elif time.monotonic() > deadline:
                 self.stop()
                 raise ServerError(f"the Prefect API server did not answer at {self.url} within {timeout:.0f} s "
-                                  "(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS)")
+                                  f"(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS); see {self.log}")
             time.sleep(0.1)
 
     @contextlib.contextmanager

@@ -60,3 +60,21 @@ def test_launch_server_dies_with_a_killed_launcher(tmp_path):
     launcher.send_signal(signal.SIGKILL)
     launcher.wait(10)
     assert _gone(server_pid, 20), "the API server outlived the launcher killed by SIGKILL"
+
+
+def test_a_server_that_keeps_exiting_is_respawned_then_reported(tmp_path, monkeypatch):
+    from flows import servers
+
+    monkeypatch.setattr(servers.sys, "executable", "/bin/false")  # every spawn exits at once, code 1
+    api = FlowAPIServer(tmp_path)
+    pids = {api.proc.pid}
+    real_spawn = api._spawn
+
+    def spawn():
+        real_spawn()
+        pids.add(api.proc.pid)
+
+    api._spawn = spawn
+    with pytest.raises(servers.ServerError, match=r"^the Prefect API server exited with code 1; see .*api-server.log$"):
+        api.wait_healthy(30)
+    assert len(pids) == 3  # started three times in all, on fresh ports
