@@ -128,13 +128,13 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
 
 @contextlib.contextmanager
 def _flow_api(meanwhile=None):
-    """Everything has been validated: start this launch's Prefect API server (unless PREFECT_API_URL
-    names one), do `meanwhile` while it boots, and run the block against it."""
-    with flow_api_server() as api:
-        if meanwhile is not None:
-            meanwhile()
-        with api.ready() if api else contextlib.nullcontext():
-            yield
+    """Everything has been validated: start this process's Prefect API server if it is not running
+    (and PREFECT_API_URL names none), do `meanwhile` while it boots, and run the block against it."""
+    api = flow_api_server()
+    if meanwhile is not None:
+        meanwhile()
+    with api.ready() if api else contextlib.nullcontext():
+        yield
 
 
 def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: bool) -> set[str]:

@@ -13,6 +13,7 @@ Every wait here is bounded; nothing binds anything but the host it is given (127
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import signal
@@ -439,8 +440,9 @@ class FlowAPIServer:
     `prefect.server.api.server:create_app`, no UI, sqlite under PREFECT_HOME, loopback), but started by
     us, so that the launch can do other work while it boots (~8-11 s here, mostly its imports) and so
     that this process never imports the server package (~2.7 s). `ready()` waits for it and points
-    Prefect at it; `stop()` ends it. It runs in its own process group (one process: uvicorn without
-    workers) and is SIGTERMed if the launching process dies, even by SIGKILL."""
+    Prefect at it; `stop()` ends it (`flow_api_server` stops it at exit). It runs in its own process
+    group (one process: uvicorn without workers) and is SIGTERMed if the launching process dies, even
+    by SIGKILL."""
 
     def __init__(self, home: Optional[Path] = None, host: str = LOOPBACK):
         import importlib.util
@@ -525,14 +527,22 @@ def _drain_prefect_workers(timeout: float = 30.0) -> None:
         worker.drain_all(timeout=timeout, at_exit=False)
 
 
-@contextlib.contextmanager
-def flow_api_server(home: Optional[Path] = None):
-    """A `FlowAPIServer` for the block, booting from now on; None when PREFECT_API_URL names a server."""
+_PROCESS_SERVER: Optional[FlowAPIServer] = None
+
+
+def flow_api_server(home: Optional[Path] = None) -> Optional[FlowAPIServer]:
+    """This process's `FlowAPIServer`: started on first use (it boots from then on) and reused by later
+    flows, as Prefect reuses its own ephemeral server; stopped at exit. None when PREFECT_API_URL names
+    a server."""
+    global _PROCESS_SERVER
     if os.environ.get("PREFECT_API_URL"):
-        yield None
-        return
-    server = FlowAPIServer(home)
-    try:
-        yield server
-    finally:
+        return None
+    home = Path(home or os.environ["PREFECT_HOME"])
+    server = _PROCESS_SERVER
+    if server is not None and (server.home != home or server.proc.poll() is not None):
         server.stop()
+        server = None
+    if server is None:
+        server = _PROCESS_SERVER = FlowAPIServer(home)
+        atexit.register(server.stop)
+    return server

@@ -1,5 +1,5 @@
-"""The Prefect API server a launch starts for its flows: loopback only, answers before the flow, gone
-after the launch, and gone when the launching process is killed."""
+"""The Prefect API server a process starts for its flows: loopback only, answers before the flow,
+reused by later flows, gone when the process exits, and gone when it is killed."""
 
 import os
 import signal
@@ -26,9 +26,10 @@ def _gone(pid: int, within: float) -> bool:
     return False
 
 
-def test_launch_server_binds_loopback_points_prefect_at_it_and_stops(tmp_path, monkeypatch):
+def test_process_server_binds_loopback_points_prefect_at_it_and_is_reused(tmp_path, monkeypatch):
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
-    with flow_api_server(tmp_path / "prefect") as api:
+    api = flow_api_server(tmp_path / "prefect")
+    try:
         assert isinstance(api, FlowAPIServer) and api.url.startswith("http://127.0.0.1:")
         with api.ready():
             from prefect.settings import PREFECT_API_URL
@@ -40,14 +41,31 @@ def test_launch_server_binds_loopback_points_prefect_at_it_and_stops(tmp_path, m
                          if c.status == psutil.CONN_LISTEN}
             assert listening == {"127.0.0.1"}
         assert "PREFECT_API_URL" not in os.environ
-        pid = api.proc.pid
-    assert _gone(pid, 15), "the launch's API server outlived its block"
+        assert flow_api_server(tmp_path / "prefect") is api  # later flows of the process reuse it
+        other = flow_api_server(tmp_path / "elsewhere")  # another PREFECT_HOME: another server
+        assert other is not api and other.home == tmp_path / "elsewhere"
+        assert _gone(api.proc.pid, 15), "the server of the previous PREFECT_HOME was not stopped"
+    finally:
+        from flows import servers
+
+        servers._PROCESS_SERVER.stop()
+        servers._PROCESS_SERVER = None
 
 
 def test_an_existing_api_url_is_used_as_is(monkeypatch):
     monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:4200/api")
-    with flow_api_server() as api:
-        assert api is None
+    assert flow_api_server() is None
+
+
+def test_a_launch_leaves_no_server_behind(tmp_path):
+    code = ("from flows.servers import flow_api_server; s = flow_api_server(); "
+            "print(s.proc.pid, flush=True)\nwith s.ready(): pass")
+    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_HOME")}
+    env["COMBOU_HOME"] = str(tmp_path)
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert _gone(int(out.stdout.split()[0]), 15), "the server outlived the process that started it"
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux only")
