@@ -72,8 +72,11 @@ def main() -> None:
     from flows.flows import grid
 
     run_stage(calls["evaluate"], ctx)  # the launches below then find every stage cached
+    from flows.servers import stop_flow_api_server
+
     launches = []
     for _ in range(2):
+        stop_flow_api_server()  # each launch as from a new `combou` process: its own API server start
         t0 = time.time()
         out = grid(cfg, [resolve_env_id("hopper")], ["v3"], [0], name="overhead-grid", progress=False)
         launches.append(time.time() - t0)

@@ -546,3 +546,11 @@ def flow_api_server(home: Optional[Path] = None) -> Optional[FlowAPIServer]:
         server = _PROCESS_SERVER = FlowAPIServer(home)
         atexit.register(server.stop)
     return server
+
+
+def stop_flow_api_server() -> None:
+    """Stop this process's `FlowAPIServer`, if one runs; the next flow starts a new one."""
+    global _PROCESS_SERVER
+    if _PROCESS_SERVER is not None:
+        _PROCESS_SERVER.stop()
+        _PROCESS_SERVER = None

@@ -12,7 +12,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from flows.servers import FlowAPIServer, flow_api_server
+from flows.servers import FlowAPIServer, flow_api_server, stop_flow_api_server
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -46,10 +46,8 @@ def test_process_server_binds_loopback_points_prefect_at_it_and_is_reused(tmp_pa
         assert other is not api and other.home == tmp_path / "elsewhere"
         assert _gone(api.proc.pid, 15), "the server of the previous PREFECT_HOME was not stopped"
     finally:
-        from flows import servers
-
-        servers._PROCESS_SERVER.stop()
-        servers._PROCESS_SERVER = None
+        stop_flow_api_server()
+    assert _gone(other.proc.pid, 15)
 
 
 def test_an_existing_api_url_is_used_as_is(monkeypatch):
