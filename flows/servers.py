@@ -8,6 +8,9 @@ session (process group), wait until it answers its health check, and return a `M
 within a bounded time. `python -m flows.servers --root DIR` (`make topology`) starts all of them on
 127.0.0.1 and prints the environment a grid needs to use them.
 
+`flow_api_server` gives this process's own Prefect API server (`FlowAPIServer`), which grids and stage
+reruns use when PREFECT_API_URL names none: started once per process and stopped at exit.
+
 Every wait here is bounded; nothing binds anything but the host it is given (127.0.0.1 by default).
 """
 
@@ -374,68 +377,9 @@ def stop_all(servers: list[ManagedProcess], timeout: float = 30.0) -> None:
         s.stop(timeout)
 
 
-def main(argv: Optional[list[str]] = None) -> int:
-    """`python -m flows.servers --root DIR`: MLflow, Prefect, a Dask scheduler and N workers on loopback,
-    until Ctrl-C."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m flows.servers", description=main.__doc__)
-    p.add_argument("--root", default=".combou/topology", help="server state (databases, logs)")
-    p.add_argument("--host", default=LOOPBACK)
-    p.add_argument("--mlflow-port", type=int, default=5000)
-    p.add_argument("--prefect-port", type=int, default=4200)
-    p.add_argument("--dask-port", type=int, default=8786)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per Dask worker")
-    args = p.parse_args(argv)
-    root = Path(args.root).resolve()
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    # Ctrl-C even when started in the background (which ignores SIGINT), and `kill` too: both stop all.
-    signal.signal(signal.SIGINT, interrupt)
-    signal.signal(signal.SIGTERM, interrupt)
-    servers: list[ManagedProcess] = []
-    try:
-        print(f"starting MLflow, Prefect and Dask under {root} (logs there) ...", flush=True)
-        ml = start_mlflow_server(root / "mlflow", args.host, args.mlflow_port, wait=False)
-        pf = start_prefect_server(root / "prefect", args.host, args.prefect_port, ui=True, wait=False)
-        servers += [ml, pf]
-        sch = start_dask_scheduler(root / "dask", args.host, args.dask_port)
-        servers.append(sch)
-        clients = {"PREFECT_API_URL": pf.url, "MLFLOW_TRACKING_URI": ml.url}
-        for i in range(args.workers):
-            servers.append(start_dask_worker(root / "dask", sch.url, f"worker-{i}", args.host, args.threads,
-                                             env=clients))
-        ml.wait_healthy(180)
-        pf.wait_healthy(180)
-        base = pf.url.removesuffix("/api")
-        print(f"\nMLflow  {ml.url}\nPrefect {base}\nDask    {sch.url} ({args.workers} workers)\n\n"
-              f"export MLFLOW_TRACKING_URI={ml.url} PREFECT_API_URL={pf.url}\n"
-              f"combou grid --envs hopper --variants all --runner dask --address {sch.url}\n\n"
-              f"Ctrl-C stops them all.", flush=True)
-        while all(s.alive() for s in servers):
-            time.sleep(1)
-        dead = [s for s in servers if not s.alive()]
-        print(f"error: {dead[0].name} exited; log {dead[0].log}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        return 0
-    except ServerError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    finally:
-        stop_all(servers)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
-
-
-# --- the Prefect API server of one launch ----------------------------------------------------------
+# --- the Prefect API server of this process -----------------------------------------------------
 class FlowAPIServer:
-    """The Prefect API server that one `grid` / `stage` launch runs its flows against, when
+    """The Prefect API server that this process's flows (`grid`, `stage`) run against when
     PREFECT_API_URL names none: the same server Prefect would start itself (uvicorn over
     `prefect.server.api.server:create_app`, no UI, sqlite under PREFECT_HOME, loopback), but started by
     us, so that the launch can do other work while it boots (~8-11 s here, mostly its imports) and so
@@ -554,3 +498,62 @@ def stop_flow_api_server() -> None:
     if _PROCESS_SERVER is not None:
         _PROCESS_SERVER.stop()
         _PROCESS_SERVER = None
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    """`python -m flows.servers --root DIR`: MLflow, Prefect, a Dask scheduler and N workers on loopback,
+    until Ctrl-C."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m flows.servers", description=main.__doc__)
+    p.add_argument("--root", default=".combou/topology", help="server state (databases, logs)")
+    p.add_argument("--host", default=LOOPBACK)
+    p.add_argument("--mlflow-port", type=int, default=5000)
+    p.add_argument("--prefect-port", type=int, default=4200)
+    p.add_argument("--dask-port", type=int, default=8786)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per Dask worker")
+    args = p.parse_args(argv)
+    root = Path(args.root).resolve()
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    # Ctrl-C even when started in the background (which ignores SIGINT), and `kill` too: both stop all.
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
+    servers: list[ManagedProcess] = []
+    try:
+        print(f"starting MLflow, Prefect and Dask under {root} (logs there) ...", flush=True)
+        ml = start_mlflow_server(root / "mlflow", args.host, args.mlflow_port, wait=False)
+        pf = start_prefect_server(root / "prefect", args.host, args.prefect_port, ui=True, wait=False)
+        servers += [ml, pf]
+        sch = start_dask_scheduler(root / "dask", args.host, args.dask_port)
+        servers.append(sch)
+        clients = {"PREFECT_API_URL": pf.url, "MLFLOW_TRACKING_URI": ml.url}
+        for i in range(args.workers):
+            servers.append(start_dask_worker(root / "dask", sch.url, f"worker-{i}", args.host, args.threads,
+                                             env=clients))
+        ml.wait_healthy(180)
+        pf.wait_healthy(180)
+        base = pf.url.removesuffix("/api")
+        print(f"\nMLflow  {ml.url}\nPrefect {base}\nDask    {sch.url} ({args.workers} workers)\n\n"
+              f"export MLFLOW_TRACKING_URI={ml.url} PREFECT_API_URL={pf.url}\n"
+              f"combou grid --envs hopper --variants all --runner dask --address {sch.url}\n\n"
+              f"Ctrl-C stops them all.", flush=True)
+        while all(s.alive() for s in servers):
+            time.sleep(1)
+        dead = [s for s in servers if not s.alive()]
+        print(f"error: {dead[0].name} exited; log {dead[0].log}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 0
+    except ServerError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    finally:
+        stop_all(servers)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
