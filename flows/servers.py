@@ -73,13 +73,15 @@ class ManagedProcess:
     process seen under it, so `stop` and `living` also cover children that outlive their parent."""
 
     def __init__(self, name: str, cmd: list[str], env: dict[str, str], log: Path, url: str,
-                 health: Optional[Callable[[], bool]] = None, cwd: Optional[Path] = None):
+                 health: Optional[Callable[[], bool]] = None, cwd: Optional[Path] = None,
+                 die_with_parent: bool = False):
         self.name, self.cmd, self.url, self.log = name, cmd, url, Path(log)
         self.log.parent.mkdir(parents=True, exist_ok=True)
         self._health = health
         self._log_file = open(self.log, "ab")
         self.proc = subprocess.Popen(cmd, env=env, cwd=str(cwd) if cwd else None, stdin=subprocess.DEVNULL,
-                                     stdout=self._log_file, stderr=subprocess.STDOUT, start_new_session=True)
+                                     stdout=self._log_file, stderr=subprocess.STDOUT, start_new_session=True,
+                                     preexec_fn=_term_when_parent_dies if die_with_parent else None)
         self.pid = self.proc.pid
         self._seen: dict[int, float] = {}  # pid -> create time: the server and every descendant seen
         self.descendants()
@@ -384,49 +386,53 @@ class FlowAPIServer:
     `prefect.server.api.server:create_app`, no UI, sqlite under PREFECT_HOME, loopback), but started by
     us, so that the launch can do other work while it boots (~8-11 s here, mostly its imports) and so
     that this process never imports the server package (~2.7 s). `ready()` waits for it and points
-    Prefect at it; `stop()` ends it (`flow_api_server` stops it at exit). It runs in its own process
-    group (one process: uvicorn without workers) and is SIGTERMed if the launching process dies, even
-    by SIGKILL."""
+    Prefect at it; `stop()` ends it (`flow_api_server` stops it at exit). It is a `ManagedProcess` (its
+    own session, stopped with everything under it) that is SIGTERMed if the launching process dies,
+    even by SIGKILL."""
 
     def __init__(self, home: Optional[Path] = None, host: str = LOOPBACK):
         import importlib.util
 
-        home = Path(home or os.environ["PREFECT_HOME"])
-        home.mkdir(parents=True, exist_ok=True)
+        self.home, self.host = Path(home or os.environ["PREFECT_HOME"]), host
         spec = importlib.util.find_spec("prefect")
         assert spec is not None and spec.submodule_search_locations, "prefect is not installed"
-        self.home, self.host, self.log = home, host, home / "api-server.log"
         self._app_dir = str(Path(list(spec.submodule_search_locations)[0]).parent)
         self._spawn()
 
+    @property
+    def proc(self) -> subprocess.Popen:
+        return self.process.proc
+
+    @property
+    def url(self) -> str:
+        return self.process.url
+
     def _spawn(self) -> None:
         port = free_port(self.host)  # free now; if another process takes it first, `wait_healthy` respawns
-        self.url = f"http://{self.host}:{port}/api"
-        self._healthy = _http_ok(f"{self.url}/health", b"true")
+        url = f"http://{self.host}:{port}"
         cmd = [sys.executable, "-m", "uvicorn", "--app-dir", self._app_dir, "--factory",
                "prefect.server.api.server:create_app", "--host", self.host, "--port", str(port),
                "--log-level", "error", "--lifespan", "on"]
         env = _quiet_env({"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1", "PREFECT__SERVER_FINAL": "1"})
-        with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen(cmd, env=env, cwd=str(self.home), stdin=subprocess.DEVNULL, stdout=log,
-                                         stderr=subprocess.STDOUT, start_new_session=True,
-                                         preexec_fn=_term_when_parent_dies)
+        self.process = ManagedProcess("prefect-api", cmd, env, self.home / "api-server.log", f"{url}/api",
+                                      _http_ok(f"{url}/api/health", b"true"), cwd=self.home, die_with_parent=True)
 
     def wait_healthy(self, timeout: float, spawns: int = 3) -> None:
         """Until it answers its health check; a server that exits first (say, its port was taken in
         the meantime) is started again on another port, `spawns` times in all."""
         deadline = time.monotonic() + timeout
-        while not self._healthy():
-            if self.proc.poll() is not None:
+        while not self.process.healthy():
+            if not self.process.alive():
+                self.process.stop()  # reaps it and closes its log
                 spawns -= 1
                 if spawns <= 0:
                     raise ServerError(f"the Prefect API server exited with code {self.proc.returncode}; "
-                                      f"see {self.log}")
+                                      f"see {self.process.log}")
                 self._spawn()
             elif time.monotonic() > deadline:
                 self.stop()
                 raise ServerError(f"the Prefect API server did not answer at {self.url} within {timeout:.0f} s "
-                                  f"(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS); see {self.log}")
+                                  f"(PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS); see {self.process.log}")
             time.sleep(0.1)
 
     @contextlib.contextmanager
@@ -451,14 +457,8 @@ class FlowAPIServer:
                 os.environ["PREFECT_API_URL"] = before
 
     def stop(self, timeout: float = 10.0) -> None:
-        """SIGTERM to its process group, SIGKILL after `timeout`; idempotent."""
-        for sig in (signal.SIGTERM, signal.SIGKILL):
-            if self.proc.poll() is not None:
-                return
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(self.proc.pid, sig)  # its own session: the group id is its pid
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.proc.wait(timeout=timeout)
+        """SIGTERM to it and its group, SIGKILL after `timeout` (`ManagedProcess.stop`); idempotent."""
+        self.process.stop(timeout)
 
 
 def _drain_prefect_workers(timeout: float = 30.0) -> None:

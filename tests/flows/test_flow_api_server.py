@@ -12,18 +12,18 @@ from pathlib import Path
 import psutil
 import pytest
 
-from flows.servers import FlowAPIServer, flow_api_server, stop_flow_api_server
+from flows.servers import FlowAPIServer, flow_api_server, pid_alive, stop_flow_api_server
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _gone(pid: int, within: float) -> bool:
     deadline = time.monotonic() + within
-    while time.monotonic() < deadline:
-        if not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE:
-            return True
+    while pid_alive(pid):
+        if time.monotonic() > deadline:
+            return False
         time.sleep(0.2)
-    return False
+    return True
 
 
 def test_process_server_binds_loopback_points_prefect_at_it_and_is_reused(tmp_path, monkeypatch):
