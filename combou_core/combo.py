@@ -5,8 +5,8 @@ Conservative term, per critic (OfflineRL-Kit's form, with its reshape bug fixed)
                    − mean Q(s, a) over push-up pairs )
 with, per push-down state s (next state s'), R uniform actions (− log uniform density), R actions from
 π(·|s) (− log π) and R actions from π(·|s') evaluated at Q(s, ·) (− log π). All 3R samples of all
-critics go through the critic ensemble in one forward pass; the sampled actions are detached (the
-conservative term trains the critics only).
+critics go through the critic ensemble in one forward pass, together with the TD batch; the sampled
+actions are detached (the conservative term trains the critics only).
 
 Which data feeds the TD batch, the push-down and push-up sets, and the rollout starts is the variant's
 routing (`variants.py`): the trainer only reads the table.
@@ -23,6 +23,7 @@ from typing import Callable, Iterator, Optional
 
 import torch
 
+from .allocator import keep_freed_memory
 from .buffers import TransitionBuffer
 from .checkpoint import DivergenceError, atomic_save, check_finite, rng_state, safe_load, set_rng_state
 from .config import ComboConfig, ConfigError
@@ -31,7 +32,7 @@ from .dynamics import ProbabilisticEnsemble
 from .envs import TerminationFn
 from .evaluation import evaluate
 from .rollout import rollout
-from .sac import SAC, Batch
+from .sac import SAC, Batch, ExtraCriticTerm
 from .variants import VariantSpec
 
 
@@ -64,6 +65,8 @@ class ComboTrainer:
         self.data, self.cfg, self.variant, self.env_id, self.seed = data, cfg, variant, env_id, seed
         self.eval_refs = eval_refs
         self.device = torch.device(device)
+        if self.device.type == "cpu":
+            keep_freed_memory()
         self.checkpoint = Path(checkpoint) if checkpoint else None
         L = data.labeled
         if "U" in variant.batch_fractions or "U" in variant.rollout_starts:
@@ -105,7 +108,9 @@ class ComboTrainer:
             start += n
         return Batch(*(torch.cat(p) for p in zip(*parts))), slices
 
-    def conservative_loss(self, batch: Batch, slices: dict[str, slice], q: torch.Tensor):
+    def conservative_term(self, batch: Batch, slices: dict[str, slice]) -> ExtraCriticTerm:
+        """The conservative term: its 3R sampled actions per push-down state (detached), to go through
+        the critics with the batch, and its loss on their Q values."""
         cfg, v = self.cfg, self.variant
         R = cfg.num_repeat
         obs = torch.cat([batch.obs[slices[s]] for s in v.push_down])
@@ -119,16 +124,26 @@ class ComboTrainer:
             rand = self.low + (self.high - self.low) * torch.rand(n * R, self.low.shape[0], device=self.device)
             all_act = torch.cat([rand, acts])  # [uniform | π(s) | π(s')], each n·R rows
             correction = torch.cat([self.log_uniform_density.expand(n * R), logps])
-        q_all = self.agent.critic(obs_rep.repeat(3, 1), all_act)  # (E, 3·n·R)
-        E = q_all.shape[0]
-        values = (q_all - correction).view(E, 3, n, R).permute(0, 2, 1, 3).reshape(E, n, 3 * R)
-        assert values.shape == (E, n, 3 * R), values.shape  # the logsumexp runs over 3R values per state
-        t = cfg.temperature
-        push_down = (t * torch.logsumexp(values / t, dim=-1)).mean(-1)  # (E,)
-        push_up = torch.cat([q[:, slices[s]] for s in v.push_up], dim=1).mean(-1)  # (E,)
-        loss = cfg.cql_weight * (push_down - push_up).sum()
-        return loss, {"loss/conservative": loss.detach(), "q/ood": q_all.detach().mean(),
-                      "q/push_down": push_down.detach().mean(), "q/push_up": push_up.detach().mean()}
+
+        def loss(q: torch.Tensor, q_all: Optional[torch.Tensor]):
+            assert q_all is not None
+            E = q_all.shape[0]  # q_all: (E, 3·n·R)
+            values = (q_all - correction).view(E, 3, n, R).permute(0, 2, 1, 3).reshape(E, n, 3 * R)
+            assert values.shape == (E, n, 3 * R), values.shape  # the logsumexp runs over 3R values per state
+            t = cfg.temperature
+            push_down = (t * torch.logsumexp(values / t, dim=-1)).mean(-1)  # (E,)
+            push_up = torch.cat([q[:, slices[s]] for s in v.push_up], dim=1).mean(-1)  # (E,)
+            total = cfg.cql_weight * (push_down - push_up).sum()
+            return total, {"loss/conservative": total.detach(), "q/ood": q_all.detach().mean(),
+                           "q/push_down": push_down.detach().mean(), "q/push_up": push_up.detach().mean()}
+
+        return ExtraCriticTerm(obs_rep.repeat(3, 1), all_act, loss)
+
+    def conservative_loss(self, batch: Batch, slices: dict[str, slice], q: torch.Tensor):
+        """The conservative term alone, given the batch's Q(s, a): (loss, metrics). Training runs the
+        term's rows in the batch's critic pass instead (`conservative_term`)."""
+        term = self.conservative_term(batch, slices)
+        return term.loss(q, self.agent.critic(term.obs, term.act))
 
     def train_step(self) -> dict[str, torch.Tensor]:
         if self._graph is not None:
@@ -137,7 +152,7 @@ class ComboTrainer:
 
     def _eager_step(self) -> dict[str, torch.Tensor]:
         batch, slices = self.sample_batch()
-        return self.agent.update(batch, lambda q: self.conservative_loss(batch, slices, q))
+        return self.agent.update(batch, self.conservative_term(batch, slices))
 
     def _graph_key(self) -> tuple[int, ...]:
         # The buffer sizes are the bounds of the index draws, baked into a captured graph.

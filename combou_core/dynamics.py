@@ -20,6 +20,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .allocator import keep_freed_memory
 from .checkpoint import atomic_save, check_finite, rng_state, safe_load, set_rng_state
 from .config import EnsembleConfig
 from .nets import EnsembleMLP, make_adam
@@ -146,6 +147,8 @@ def train_ensemble(
     """
     cfg = model.cfg
     device = x.device
+    if device.type == "cpu":
+        keep_freed_memory()
     gen = torch.Generator().manual_seed(seed)  # split only; sampling uses the global stream (checkpointed)
     if source is None:
         source = torch.ones(x.shape[0], dtype=torch.bool, device=device)

@@ -2,6 +2,8 @@
 
 Every ensemble (dynamics members, reward members, twin critics) is one module whose members run in a
 single batched matmul (`torch.baddbmm` over an (E, in, out) weight), never a Python loop over members.
+On CPU the critic ensemble's forward and backward are written out by hand (`_ReluEnsembleQ`), in
+cache-sized row chunks; elsewhere, and for every other ensemble, autograd runs the modules.
 """
 
 from __future__ import annotations
@@ -37,42 +39,108 @@ class EnsembleLinear(nn.Module):
         weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
         if x.dim() == 2:  # shared input for all (selected) members
             x = x.unsqueeze(0).expand(weight.shape[0], -1, -1)
-        if self.out_features == 1 and x.device.type == "cpu":
-            return _EnsembleScalarHead.apply(x, weight, bias)
         return torch.baddbmm(bias, x, weight)
 
 
-class _EnsembleScalarHead(torch.autograd.Function):
-    """`baddbmm(bias, x, weight)` for a single output unit (the critics' Q head), on CPU.
+# Rows per chunk of the fused critic pass: each chunk's activations, E x rows x width float32, are ~2 MiB,
+# so a chunk's elementwise passes (bias, ReLU, its backward, bias sums) run on cache-resident data
+# right after the GEMM that produced it. Measured, 2 critics x 4096 rows x 256 x 256, forward and
+# backward: 89 ms against 98 ms unchunked on 1 thread, 49.4 against 51 ms on 2 (chunks of 512-2048
+# rows are all within 2% of this; 256 rows is slower from the per-op overhead).
+_CHUNK_BYTES = 2 << 20
 
-    A batched matmul with one output column runs at ~1 GFLOP/s on CPU (measured: 4 ms forward, 11 ms
-    backward for 2 x 3840 x 256); as matrix-vector products and a broadcast outer product the same
-    numbers take ~1 ms forward and ~2 ms backward. Same math, float rounding aside.
+
+class _ReluEnsembleQ(torch.autograd.Function):
+    """An ensemble of ReLU MLPs with a one-unit head (the critics), forward and backward by hand, CPU.
+
+    Same math as the module path, float rounding aside, with three savings:
+      * rows run in cache-sized chunks (_CHUNK_BYTES), through forward and through backward;
+      * the head is matrix-vector products (a one-column batched GEMM runs at ~1 GFLOP/s on CPU), and
+        its input gradient is never formed: the last hidden layer's gradient is the ReLU mask applied
+        to the broadcast dL/dQ, and the head weights w are folded into that layer's weight, bias and
+        input gradients (dL/dpre = mask·dL/dQ·w, so dW = (hᵀ mask·dL/dQ)·w and dh = (mask·dL/dQ)(W·w)ᵀ);
+      * weight gradients are only computed for inputs that require them: `frozen` passes (the actor
+        loss, where only dQ/da matters) hand in detached weights and pay for the input gradient only.
+    Inputs: x (N, in) shared by all members or (E, N, in), then W1, b1, ..., W_head, b_head as stored
+    by EnsembleLinear. Output (E, N).
     """
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        E, B, _ = x.shape
-        w = weight.squeeze(-1)  # (E, in)
-        out = torch.empty(E, B, 1, dtype=x.dtype, device=x.device)  # not a view: callers may modify it in place
-        for e in range(E):  # E matrix-vector products (BLAS-2); E is the critic count (2)
-            torch.mv(x[e], w[e], out=out[e, :, 0])
-        out.add_(bias)
-        ctx.save_for_backward(x, weight)
-        return out
+    def forward(ctx, x: torch.Tensor, *params: torch.Tensor) -> torch.Tensor:
+        Ws, bs = params[0::2], params[1::2]
+        E = Ws[0].shape[0]
+        xin = x.unsqueeze(0).expand(E, -1, -1) if x.dim() == 2 else x
+        N = xin.shape[1]
+        acts = [xin] + [torch.empty(E, N, W.shape[2], dtype=x.dtype, device=x.device) for W in Ws[:-1]]
+        w_head = Ws[-1].view(E, -1)
+        q = bs[-1].view(E, 1).expand(E, N).contiguous()
+        for s, t in _row_chunks(N, E, Ws):
+            h = xin[:, s:t]
+            for W, b, act in zip(Ws[:-1], bs[:-1], acts[1:]):
+                out = act[:, s:t]
+                torch.baddbmm(b, h, W, out=out)
+                h = out.relu_()
+            for e in range(E):  # E matrix-vector products; E is the critic count (2)
+                q[e, s:t].addmv_(h[e], w_head[e])
+        ctx.shared_input = x.dim() == 2
+        ctx.save_for_backward(*acts, *params)
+        return q
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        x, weight = ctx.saved_tensors
-        g = grad.squeeze(-1)  # (E, B)
-        gx = gw = gb = None
-        if ctx.needs_input_grad[0]:
-            gx = grad * weight.transpose(1, 2)  # (E, B, 1) * (E, 1, in): outer products
-        if ctx.needs_input_grad[1]:
-            gw = torch.stack([torch.mv(x[e].t(), g[e]) for e in range(x.shape[0])]).unsqueeze(-1)
-        if ctx.needs_input_grad[2]:
-            gb = g.sum(1).view(-1, 1, 1)
-        return gx, gw, gb
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_q: torch.Tensor):
+        saved = ctx.saved_tensors
+        L = (len(saved) - 1) // 3  # hidden layers; saved = L+1 activations, then 2(L+1) params
+        acts, params = saved[: L + 1], saved[L + 1:]
+        Ws = params[0::2]
+        need = ctx.needs_input_grad  # (x, W1, b1, ..., W_head, b_head)
+        E, N = grad_q.shape
+        top = acts[-1]
+        w_head = Ws[-1].view(E, -1)
+        scale = w_head.unsqueeze(1)  # (E, 1, H_L): the head weights, folded into the last hidden layer
+        gW = [torch.zeros_like(W) if need[1 + 2 * i] else None for i, W in enumerate(Ws[:-1])]
+        gb = [torch.zeros(E, 1, W.shape[2], dtype=W.dtype, device=W.device) if need[2 + 2 * i] else None
+              for i, W in enumerate(Ws[:-1])]
+        g_head = torch.zeros_like(w_head) if need[2 * L + 1] else None
+        W_t = [W.transpose(1, 2) for W in Ws[:-1]]
+        W_t[-1] = (Ws[L - 1] * scale).transpose(1, 2)
+        gx = torch.empty(E, N, acts[0].shape[2], dtype=grad_q.dtype, device=grad_q.device) if need[0] else None
+        for s, t in _row_chunks(N, E, Ws):
+            gq = grad_q[:, s:t]
+            if g_head is not None:
+                for e in range(E):
+                    g_head[e].addmv_(top[e, s:t].t(), gq[e])
+            # dL/dpre of the last hidden layer, over w: the ReLU mask applied to the broadcast dL/dQ.
+            g = torch.ops.aten.threshold_backward(gq.unsqueeze(-1).expand(E, t - s, top.shape[2]), top[:, s:t], 0.0)
+            for i in range(L - 1, -1, -1):  # layer i maps acts[i] -> acts[i + 1]
+                h_in = acts[i][:, s:t]
+                if gW[i] is not None:
+                    gW[i].baddbmm_(h_in.transpose(1, 2), g)
+                if gb[i] is not None:
+                    gb[i] += g.sum(1, keepdim=True)
+                if i > 0:
+                    gh = torch.bmm(g, W_t[i])
+                    g = torch.ops.aten.threshold_backward.grad_input(gh, h_in, 0.0, grad_input=gh)
+                elif gx is not None:
+                    torch.bmm(g, W_t[0], out=gx[:, s:t])
+        if gW[L - 1] is not None:
+            gW[L - 1].mul_(scale)
+        if gb[L - 1] is not None:
+            gb[L - 1].mul_(scale)
+        grads: list[Optional[torch.Tensor]] = []
+        for i in range(L):
+            grads += [gW[i], gb[i]]
+        grads.append(None if g_head is None else g_head.unsqueeze(-1))
+        grads.append(grad_q.sum(1).view(E, 1, 1) if need[2 * L + 2] else None)
+        if gx is not None and ctx.shared_input:
+            gx = gx.sum(0)
+        return (gx, *grads)
+
+
+def _row_chunks(n: int, ensemble: int, weights) -> list[tuple[int, int]]:
+    width = max(W.shape[2] for W in weights)
+    rows = max(64, _CHUNK_BYTES // (4 * ensemble * width))
+    return [(s, min(s + rows, n)) for s in range(0, n, rows)]
 
 
 class EnsembleMLP(nn.Module):
@@ -91,9 +159,19 @@ class EnsembleMLP(nn.Module):
         self.layers = nn.ModuleList(EnsembleLinear(ensemble, a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.act = {"relu": _relu_, "swish": F.silu}[activation]
         self.ensemble = ensemble
+        # ReLU members with a one-unit head (the critics) run through _ReluEnsembleQ on CPU.
+        self.fused_q = activation == "relu" and out_dim == 1 and len(hidden) > 0
 
-    def forward(self, x: torch.Tensor, members: Optional[torch.Tensor] = None) -> torch.Tensor:
-        """(E, B, out); with `members` (indices), only those members: (len(members), B, out)."""
+    def forward(self, x: torch.Tensor, members: Optional[torch.Tensor] = None, frozen: bool = False) -> torch.Tensor:
+        """(E, B, out); with `members` (indices), only those members: (len(members), B, out).
+
+        `frozen`: the weights are constants for this pass (gradients reach the inputs only). Only the
+        fused CPU critic path acts on it; elsewhere autograd's `backward(inputs=...)` prunes instead."""
+        if self.fused_q and members is None and x.device.type == "cpu":
+            params = [p for layer in self.layers for p in (layer.weight, layer.bias)]
+            if frozen:
+                params = [p.detach() for p in params]
+            return _ReluEnsembleQ.apply(x, *params).unsqueeze(-1)
         for layer in self.layers[:-1]:
             x = self.act(layer(x, members))
         return self.layers[-1](x, members)
@@ -161,8 +239,9 @@ class CriticEnsemble(nn.Module):
         self.net = EnsembleMLP(ensemble, obs_dim + act_dim, 1, hidden, "relu")
         self.ensemble = ensemble
 
-    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, act], dim=-1)).squeeze(-1)
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        """`frozen`: only dQ/d(obs, act) is wanted (the actor loss); see EnsembleMLP.forward."""
+        return self.net(torch.cat([obs, act], dim=-1), frozen=frozen).squeeze(-1)
 
 
 def make_adam(params, lr: float) -> torch.optim.Adam:

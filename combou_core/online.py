@@ -13,6 +13,7 @@ from typing import Callable, Iterator, Optional
 import gymnasium as gym
 import torch
 
+from .allocator import keep_freed_memory
 from .buffers import TransitionBuffer
 from .checkpoint import atomic_save, check_finite, rng_state, safe_load, set_rng_state
 from .config import OnlineSACConfig
@@ -32,6 +33,8 @@ class OnlineRun:
                  device: str = "cpu"):
         self.env_id, self.cfg, self.seed = env_id, cfg, seed
         self.checkpoint = Path(checkpoint) if checkpoint else None
+        if torch.device(device).type == "cpu":
+            keep_freed_memory()
         spec = env_spec(env_id)
         torch.manual_seed(seed)
         self.agent = SAC(spec.obs_dim, spec.act_dim, spec.action_low, spec.action_high, cfg.sac, device)

@@ -25,6 +25,16 @@ class Batch(NamedTuple):
     done: torch.Tensor  # (B,) float, 1 where the transition terminated (not truncated)
 
 
+class ExtraCriticTerm(NamedTuple):
+    """A term added to the critic loss (COMBO's conservative term). Its rows (obs, act), if any, go
+    through the critics in the same pass as the batch's; `loss(q, q_rows)` gets both Q tensors, (E, B)
+    and (E, rows), and returns (loss, metrics)."""
+
+    obs: Optional[torch.Tensor]
+    act: Optional[torch.Tensor]
+    loss: Callable[[torch.Tensor, Optional[torch.Tensor]], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+
+
 class SAC(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, action_low: Sequence[float], action_high: Sequence[float],
                  cfg: SACConfig, device: str | torch.device = "cpu"):
@@ -53,29 +63,31 @@ class SAC(nn.Module):
                 q_next = q_next - self.alpha * next_logp
             return batch.rew + self.cfg.gamma * (1.0 - batch.done) * q_next
 
-    def update(
-        self,
-        batch: Batch,
-        extra_critic_loss: Optional[Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, torch.Tensor]]]] = None,
-    ) -> dict[str, torch.Tensor]:
+    def update(self, batch: Batch, extra: Optional[ExtraCriticTerm] = None) -> dict[str, torch.Tensor]:
         """One gradient step on critics, actor and alpha. Returns detached metric tensors."""
         target = self.td_target(batch)
-        q = self.critic(batch.obs, batch.act)  # (E, B)
+        q_rows = None
+        if extra is not None and extra.obs is not None:
+            # One critic pass over the batch and the extra rows (fewer, larger GEMMs; one backward).
+            q_all = self.critic(torch.cat([batch.obs, extra.obs]), torch.cat([batch.act, extra.act]))
+            q, q_rows = q_all[:, : batch.obs.shape[0]], q_all[:, batch.obs.shape[0]:]
+        else:
+            q = self.critic(batch.obs, batch.act)  # (E, B)
         td_loss = (q - target.unsqueeze(0)).pow(2).mean(1).sum()
         critic_loss = td_loss
         metrics: dict[str, torch.Tensor] = {}
-        if extra_critic_loss is not None:
-            extra, extra_metrics = extra_critic_loss(q)  # gets Q(s, a) of the batch: no second forward
-            critic_loss = critic_loss + extra
+        if extra is not None:
+            extra_loss, extra_metrics = extra.loss(q, q_rows)
+            critic_loss = critic_loss + extra_loss
             metrics.update(extra_metrics)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
-        # Actor: gradients flow through Q into the actions only; `inputs=` keeps the critic's weight
-        # gradients from being computed at all.
+        # Actor: gradients flow through Q into the actions only; `frozen` and `inputs=` keep the critic's
+        # weight gradients from being computed at all.
         act_pi, logp = self.actor(batch.obs)
-        q_pi = self.critic(batch.obs, act_pi).min(0).values
+        q_pi = self.critic(batch.obs, act_pi, frozen=True).min(0).values
         actor_loss = (self.alpha * logp - q_pi).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward(inputs=list(self.actor.parameters()))

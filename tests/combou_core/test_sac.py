@@ -11,7 +11,7 @@ from torch.distributions import Normal
 
 from combou_core.config import SACConfig
 from combou_core.nets import LOG_STD_MAX, LOG_STD_MIN, CriticEnsemble, TanhGaussianActor, soft_update
-from combou_core.sac import SAC, Batch
+from combou_core.sac import SAC, Batch, ExtraCriticTerm
 
 LOW, HIGH = (0.0, -1.0), (2.0, 3.0)  # scale (1, 2), bias (1, 1)
 SMALL = SACConfig(actor_hidden=(16,), critic_hidden=(16,), batch_size=32)
@@ -70,6 +70,43 @@ def test_critic_ensemble_and_soft_update():
         torch.testing.assert_close(t, 0.75 * b + 0.25 * s)
 
 
+@pytest.mark.parametrize("hidden, rows", [((8,), 5), ((16, 16, 16), 3000), ((64, 64), 2100)])
+def test_fused_cpu_critic_matches_autograd(hidden, rows, monkeypatch):
+    """The hand-written critic pass (row chunks, head folded into the last layer) gives autograd's
+    values and gradients: for the weights, the biases, both inputs, and in a frozen pass."""
+    import combou_core.nets as nets
+
+    monkeypatch.setattr(nets, "_CHUNK_BYTES", 2 * 4 * 64 * 700)  # several chunks, the last one partial
+    torch.manual_seed(0)
+    critic = CriticEnsemble(11, 3, hidden, ensemble=2)
+    obs = torch.randn(rows, 11, requires_grad=True)
+    act = torch.randn(rows, 3, requires_grad=True)
+    weights = torch.linspace(-1, 1, rows)
+
+    def run(fused: bool, frozen: bool = False):
+        critic.net.fused_q = fused
+        q = critic(obs, act, frozen=frozen)
+        loss = (q.pow(2) * weights).sum() + 3 * q[1].sum()
+        wrt = [obs, act] + ([] if frozen else list(critic.parameters()))
+        return q, torch.autograd.grad(loss, wrt)
+
+    q_ref, g_ref = run(False)
+    q_fused, g_fused = run(True)
+    torch.testing.assert_close(q_fused, q_ref, rtol=1e-5, atol=1e-5)
+    assert len(g_fused) == 2 + 2 * (len(hidden) + 1)
+    for a, b in zip(g_fused, g_ref):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    _, g_frozen = run(True, frozen=True)
+    for a, b in zip(g_frozen, g_ref[:2]):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    critic.net.fused_q = True
+    q = critic(obs, act, frozen=True)
+    q.sum().backward()
+    assert all(p.grad is None for p in critic.parameters())  # a frozen pass leaves the weights alone
+    assert obs.grad is not None and act.grad is not None
+
+
 @pytest.mark.parametrize("deterministic_backup", [False, True])
 def test_td_target(deterministic_backup):
     torch.manual_seed(0)
@@ -98,13 +135,17 @@ def test_update_steps_every_part():
     target0 = [p.clone() for p in sac.critic_target.parameters()]
     alpha0 = float(sac.alpha)
     calls = []
+    rows_obs, rows_act = torch.randn(5, 3), torch.rand(5, 2)
 
-    def extra(q):
-        calls.append(q.shape)
-        return q.sum() * 0.0, {"extra/metric": torch.tensor(3.0)}
+    def extra_loss(q, q_rows):
+        calls.append((q.shape, q_rows.shape))
+        # The extra rows went through the same critics: their Q values are the critic's on those rows.
+        torch.testing.assert_close(q_rows, sac.critic(rows_obs, rows_act))
+        torch.testing.assert_close(q, sac.critic(batch.obs, batch.act))
+        return q_rows.sum() * 0.0, {"extra/metric": torch.tensor(3.0)}
 
-    m = sac.update(batch, extra)
-    assert calls == [(2, 32)]  # the extra loss gets the batch's Q(s, a) of every critic
+    m = sac.update(batch, ExtraCriticTerm(rows_obs, rows_act, extra_loss))
+    assert calls == [((2, 32), (2, 5))]  # the batch's Q(s, a) and the extra rows', of every critic
     for k in ("loss/critic", "loss/td", "loss/actor", "q/data", "alpha", "entropy", "extra/metric"):
         assert isinstance(m[k], torch.Tensor) and not m[k].requires_grad, k
     assert all(not torch.equal(a, b) for a, b in zip(actor0, sac.actor.parameters()))
