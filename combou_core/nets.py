@@ -55,8 +55,8 @@ class _ReluEnsembleQ(torch.autograd.Function):
 
     Same math as the module path, float rounding aside, with three savings:
       * rows run in cache-sized chunks (_CHUNK_BYTES), through forward and through backward;
-      * the head is matrix-vector products (a one-column batched GEMM runs at ~1 GFLOP/s on CPU), and
-        its input gradient is never formed: the last hidden layer's gradient is the ReLU mask applied
+      * the head runs as one-row GEMMs (Qᵀ = wᵀhᵀ, dwᵀ = dQᵀh; a one-column GEMM, Q = hw, runs at
+        ~1 GFLOP/s on CPU), and its input gradient is never formed: the last hidden layer's gradient is the ReLU mask applied
         to the broadcast dL/dQ, and the head weights w are folded into that layer's weight, bias and
         input gradients (dL/dpre = mask·dL/dQ·w, so dW = (hᵀ mask·dL/dQ)·w and dh = (mask·dL/dQ)(W·w)ᵀ);
       * weight gradients are only computed for inputs that require them: `frozen` passes (the actor
@@ -72,16 +72,16 @@ class _ReluEnsembleQ(torch.autograd.Function):
         xin = x.unsqueeze(0).expand(E, -1, -1) if x.dim() == 2 else x
         N = xin.shape[1]
         acts = [xin] + [torch.empty(E, N, W.shape[2], dtype=x.dtype, device=x.device) for W in Ws[:-1]]
-        w_head = Ws[-1].view(E, -1)
-        q = bs[-1].view(E, 1).expand(E, N).contiguous()
+        w_head_t = Ws[-1].transpose(1, 2)  # (E, 1, H_L)
+        q_parts = []
         for s, t in _row_chunks(N, E, Ws):
             h = xin[:, s:t]
             for W, b, act in zip(Ws[:-1], bs[:-1], acts[1:]):
                 out = act[:, s:t]
                 torch.baddbmm(b, h, W, out=out)
                 h = out.relu_()
-            for e in range(E):  # E matrix-vector products; E is the critic count (2)
-                q[e, s:t].addmv_(h[e], w_head[e])
+            q_parts.append(torch.baddbmm(bs[-1], w_head_t, h.transpose(1, 2)))  # Qᵀ = wᵀhᵀ: (E, 1, rows)
+        q = torch.cat(q_parts, 2).view(E, N)
         ctx.shared_input = x.dim() == 2
         ctx.save_for_backward(*acts, *params)
         return q
@@ -101,15 +101,14 @@ class _ReluEnsembleQ(torch.autograd.Function):
         gW = [torch.zeros_like(W) if need[1 + 2 * i] else None for i, W in enumerate(Ws[:-1])]
         gb = [torch.zeros(E, 1, W.shape[2], dtype=W.dtype, device=W.device) if need[2 + 2 * i] else None
               for i, W in enumerate(Ws[:-1])]
-        g_head = torch.zeros_like(w_head) if need[2 * L + 1] else None
         W_t = [W.transpose(1, 2) for W in Ws[:-1]]
         W_t[-1] = (Ws[L - 1] * scale).transpose(1, 2)
         gx = torch.empty(E, N, acts[0].shape[2], dtype=grad_q.dtype, device=grad_q.device) if need[0] else None
+        g_head = torch.zeros(E, 1, top.shape[2], dtype=top.dtype, device=top.device) if need[2 * L + 1] else None
         for s, t in _row_chunks(N, E, Ws):
             gq = grad_q[:, s:t]
             if g_head is not None:
-                for e in range(E):
-                    g_head[e].addmv_(top[e, s:t].t(), gq[e])
+                g_head.baddbmm_(gq.unsqueeze(1), top[:, s:t])  # dwᵀ += dQᵀh
             # dL/dpre of the last hidden layer, over w: the ReLU mask applied to the broadcast dL/dQ.
             g = torch.ops.aten.threshold_backward(gq.unsqueeze(-1).expand(E, t - s, top.shape[2]), top[:, s:t], 0.0)
             for i in range(L - 1, -1, -1):  # layer i maps acts[i] -> acts[i + 1]
@@ -130,7 +129,7 @@ class _ReluEnsembleQ(torch.autograd.Function):
         grads: list[Optional[torch.Tensor]] = []
         for i in range(L):
             grads += [gW[i], gb[i]]
-        grads.append(None if g_head is None else g_head.unsqueeze(-1))
+        grads.append(None if g_head is None else g_head.transpose(1, 2))
         grads.append(grad_q.sum(1).view(E, 1, 1) if need[2 * L + 2] else None)
         if gx is not None and ctx.shared_input:
             gx = gx.sum(0)

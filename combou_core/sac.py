@@ -94,9 +94,9 @@ class SAC(nn.Module):
         self.actor_opt.step()
 
         if self.cfg.auto_alpha:
-            alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
-            self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
+            # The loss −log α·(log π + H̄), averaged, has gradient −mean(log π + H̄) in log α: set it
+            # directly rather than run an autograd pass for one scalar.
+            self.log_alpha.grad = -(logp.detach() + self.target_entropy).mean()
             self.alpha_opt.step()
 
         soft_update(self.critic_target, self.critic, self.cfg.tau)
