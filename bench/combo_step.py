@@ -92,12 +92,16 @@ def step_gemms(tr) -> list[tuple]:
 
 
 def count_flops_once(tr, step_fn) -> int:
-    """FlopCounterMode over one real step. It knows mm/addmm/bmm/baddbmm; matrix-vector products (the
-    critics' one-unit Q head runs as mv on CPU) are added here with the same 2·M·K rule."""
+    """FlopCounterMode over one real step. It knows mm/addmm/bmm/baddbmm; the in-place accumulating
+    baddbmm_ (the critics' chunked weight gradients) and any matrix-vector products are added here
+    with the same 2·M·K·N rule."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
     aten = torch.ops.aten
+
+    def baddbmm_flop(self_shape, a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
+        return 2 * a_shape[0] * a_shape[1] * a_shape[2] * b_shape[2]
 
     def mv_flop(a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
         return 2 * a_shape[0] * a_shape[1]
@@ -105,19 +109,15 @@ def count_flops_once(tr, step_fn) -> int:
     def addmv_flop(self_shape, a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
         return 2 * a_shape[0] * a_shape[1]
 
-    with FlopCounterMode(display=False, custom_mapping={aten.mv: mv_flop, aten.addmv: addmv_flop}) as fc:
+    mapping = {aten.baddbmm_: baddbmm_flop, aten.mv: mv_flop, aten.addmv: addmv_flop, aten.addmv_: addmv_flop}
+    with FlopCounterMode(display=False, custom_mapping=mapping) as fc:
         step_fn()
     return int(fc.get_total_flops())
 
 
-def head_dw_unneeded(tr) -> int:
-    s = tr.cfg.sac
-    return 2 * s.num_critics * s.batch_size * s.critic_hidden[-1]
-
-
 def head_dx_flops(tr) -> int:
-    """The Q head's input gradients: an outer product done as a broadcast multiply on CPU (not a
-    matmul, so FlopCounterMode does not see it); the analytic total counts it as 2·M·N·1."""
+    """The Q head's input gradients, which the analytic total counts as 2·M·N·1 GEMMs: the CPU critic
+    path never forms them (the head weights are folded into the last hidden layer's gradients)."""
     from benchlib import gemm_flops
 
     return sum(gemm_flops(g) for g in step_gemms(tr) if g[0].startswith("critic") and g[6] == "nt" and g[4] == 1)
@@ -171,11 +171,10 @@ def worker(args) -> dict:
             "ms_rounds": [round(1e3 * t, 2) for t in times],
             "steps_per_s": 1.0 / median(times),
             "flops_analytic": analytic, "flops_counted": counted,
-            # counted = analytic - the head's dx (a broadcast multiply, not seen) + the head's dW in the
-            # actor-loss pass (a custom autograd Function cannot tell it is not needed; discarded).
+            # counted = analytic - the head's dx (never formed: folded into the layer below).
             "flops_check": None if counted is None else {
-                "head_dx_as_mul": head_dx_flops(tr), "head_dw_unneeded": head_dw_unneeded(tr),
-                "equal": counted == analytic - head_dx_flops(tr) + head_dw_unneeded(tr),
+                "head_dx_folded": head_dx_flops(tr),
+                "equal": counted == analytic - head_dx_flops(tr),
                 "main_gemm_share": sum(gemm_flops(g) for g in main) / analytic},
             "push_down_rows": sum(tr.counts[s] for s in tr.variant.push_down),
         }

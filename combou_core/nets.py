@@ -42,11 +42,11 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(bias, x, weight)
 
 
-# Rows per chunk of the fused critic pass: each chunk's activations, E x rows x width float32, are ~2 MiB,
-# so a chunk's elementwise passes (bias, ReLU, its backward, bias sums) run on cache-resident data
-# right after the GEMM that produced it. Measured, 2 critics x 4096 rows x 256 x 256, forward and
-# backward: 89 ms against 98 ms unchunked on 1 thread, 49.4 against 51 ms on 2 (chunks of 512-2048
-# rows are all within 2% of this; 256 rows is slower from the per-op overhead).
+# Rows per chunk of the fused critic pass: each chunk's activations, E x rows x width float32, are ~2 MiB
+# per intra-op thread, so a chunk's elementwise passes (bias, ReLU, its backward, bias sums) run on
+# cache-resident data right after the GEMM that produced it. Measured, whole COMBO step at d3rlpy's
+# settings (2 critics, 4096 rows x 256 x 256 per pass), alternating in one process: 1 thread 107.5 ms
+# at 1-2 MiB, 109.2 at 4, 111.5 at 8; 2 threads 64.9 at 1 MiB, 63.2 at 2, 62.1 at 4 and 8.
 _CHUNK_BYTES = 2 << 20
 
 
@@ -138,7 +138,7 @@ class _ReluEnsembleQ(torch.autograd.Function):
 
 def _row_chunks(n: int, ensemble: int, weights) -> list[tuple[int, int]]:
     width = max(W.shape[2] for W in weights)
-    rows = max(64, _CHUNK_BYTES // (4 * ensemble * width))
+    rows = max(64, _CHUNK_BYTES * torch.get_num_threads() // (4 * ensemble * width))
     return [(s, min(s + rows, n)) for s in range(0, n, rows)]
 
 

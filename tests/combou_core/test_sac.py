@@ -76,9 +76,12 @@ def test_fused_cpu_critic_matches_autograd(hidden, rows, monkeypatch):
     values and gradients: for the weights, the biases, both inputs, and in a frozen pass."""
     import combou_core.nets as nets
 
-    monkeypatch.setattr(nets, "_CHUNK_BYTES", 2 * 4 * 64 * 700)  # several chunks, the last one partial
+    # Chunks of 700 rows at width 64 (2800 at width 16): several chunks, the last one partial at 3000.
+    monkeypatch.setattr(nets, "_CHUNK_BYTES", -(-2 * 4 * 64 * 700 // torch.get_num_threads()))
     torch.manual_seed(0)
     critic = CriticEnsemble(11, 3, hidden, ensemble=2)
+    weights_ = [layer.weight for layer in critic.net.layers[:-1]]
+    assert len(nets._row_chunks(rows, 2, weights_)) == {5: 1, 3000: 2, 2100: 3}[rows]
     obs = torch.randn(rows, 11, requires_grad=True)
     act = torch.randn(rows, 3, requires_grad=True)
     weights = torch.linspace(-1, 1, rows)
