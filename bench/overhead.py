@@ -4,9 +4,11 @@ Measures, in one process:
   * the cpu-profile COMBO stage itself for a few epochs (run_stage, no Prefect, no MLflow), giving
     seconds per epoch, from which the full stage (cpu profile: 40 epochs) is extrapolated;
   * MLflow: logging one epoch's metrics through the same EpochLogger path the flows use;
-  * Prefect: two whole launches (`flows.flows.grid`) of the same run with every stage cached: the
+  * Prefect: three whole launches (`flows.flows.grid`) of the same run with every stage cached: the
     launch's API server start, the flow, its tasks and the MLflow run setup, i.e. everything but the
-    stages' own compute (the first in a fresh home, so it also creates the Prefect and MLflow databases).
+    stages' own compute. The first runs in a fresh home on an empty user cache, so it creates the
+    Prefect and MLflow databases and the Prefect database template; the second finds them; the third
+    gets new, empty databases (as a new home does) with the template present.
 Prints a table and a JSON line last. Usage: OMP_NUM_THREADS=1 .venv/bin/python bench/overhead.py [--epochs 2]
 """
 
@@ -29,6 +31,7 @@ def main() -> None:
     args = ap.parse_args()
     home = Path(tempfile.mkdtemp(prefix="combou-overhead-"))
     os.environ["COMBOU_HOME"] = str(home)
+    os.environ["COMBOU_CACHE_DIR"] = str(home / "user-cache")  # no Prefect database template yet
     import torch
 
     torch.set_num_threads(1)
@@ -74,26 +77,34 @@ def main() -> None:
     run_stage(calls["evaluate"], ctx)  # the launches below then find every stage cached
     from flows.servers import stop_flow_api_server
 
-    launches = []
-    for _ in range(2):
+    def launch() -> float:
         stop_flow_api_server()  # each launch as from a new `combou` process: its own API server start
         t0 = time.time()
         out = grid(cfg, [resolve_env_id("hopper")], ["v3"], [0], name="overhead-grid", progress=False)
-        launches.append(time.time() - t0)
         assert all(st["how"] == "cached" for st in out.stages), out.stages
-    prefect_s = launches[0]
+        return time.time() - t0
 
-    share = (mlflow_s + prefect_s) / full_stage_s
+    launches = {"first_ever": launch(),  # fresh databases and no template on this machine: makes it
+                "again": launch()}
+    # New, empty Prefect and MLflow databases (as in a new home), the template now in the user cache.
+    os.environ["PREFECT_HOME"] = str(home / "prefect-2")
+    os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{home / 'mlflow-2' / 'mlflow.db'}"
+    launches["fresh"] = launch()
+    stop_flow_api_server()
+
+    shares = {k: (mlflow_s + v) / full_stage_s for k, v in launches.items()}
     rows = [("cpu-profile COMBO epoch (measured)", per_epoch), ("full stage, 40 epochs (extrapolated)", full_stage_s),
             ("MLflow: 40 epochs logged one by one", mlflow_s),
-            ("launch, all stages cached, fresh home", launches[0]), ("launch, all stages cached, again", launches[1])]
+            ("launch, all stages cached, fresh home, first on the machine", launches["first_ever"]),
+            ("launch, all stages cached, again", launches["again"]),
+            ("launch, all stages cached, fresh home", launches["fresh"])]
     for name, v in rows:
-        print(f"{name:42s} {v:9.2f} s")
-    print(f"Prefect + MLflow share of a cpu-profile COMBO stage: {100 * share:.2f}% "
-          f"(first launch in a fresh home; {100 * (mlflow_s + launches[1]) / full_stage_s:.2f}% for a later one)")
+        print(f"{name:60s} {v:9.2f} s")
+    print(f"Prefect + MLflow share of a cpu-profile COMBO stage: {100 * shares['again']:.2f}% per launch, "
+          f"{100 * shares['fresh']:.2f}% for a fresh home's first, {100 * shares['first_ever']:.2f}% for the "
+          f"machine's first (it makes the Prefect database template)")
     print(json.dumps({"stage_epoch_s": per_epoch, "full_stage_s": full_stage_s, "mlflow_s": mlflow_s,
-                      "launch_fresh_s": launches[0], "launch_again_s": launches[1], "prefect_s": prefect_s,
-                      "overhead_share": share, "overhead_share_again": (mlflow_s + launches[1]) / full_stage_s,
+                      "launch_s": launches, "overhead_share": shares["again"], "overhead_shares": shares,
                       "threads": 1}))
 
 

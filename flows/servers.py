@@ -29,6 +29,7 @@ import urllib.request
 from pathlib import Path
 from typing import Callable, Optional
 
+from . import prefect_template
 from .tracking import tracking_uri
 
 LOOPBACK = "127.0.0.1"
@@ -388,7 +389,8 @@ class FlowAPIServer:
     that this process never imports the server package (~2.7 s). `ready()` waits for it and points
     Prefect at it; `stop()` ends it (`flow_api_server` stops it at exit). It is a `ManagedProcess` (its
     own session, stopped with everything under it) that is SIGTERMed if the launching process dies,
-    even by SIGKILL."""
+    even by SIGKILL. A home without a database starts from `prefect_template` (skipping ~8 s of
+    migrations); the first such home on a machine makes that template."""
 
     def __init__(self, home: Optional[Path] = None, host: str = LOOPBACK):
         import importlib.util
@@ -397,6 +399,7 @@ class FlowAPIServer:
         spec = importlib.util.find_spec("prefect")
         assert spec is not None and spec.submodule_search_locations, "prefect is not installed"
         self._app_dir = str(Path(list(spec.submodule_search_locations)[0]).parent)
+        self.database = prefect_template.seed(self.home)  # "seeded", "fresh" or "existing"
         self._spawn()
 
     @property
@@ -413,7 +416,8 @@ class FlowAPIServer:
         cmd = [sys.executable, "-m", "uvicorn", "--app-dir", self._app_dir, "--factory",
                "prefect.server.api.server:create_app", "--host", self.host, "--port", str(port),
                "--log-level", "error", "--lifespan", "on"]
-        env = _quiet_env({"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1", "PREFECT__SERVER_FINAL": "1"})
+        env = _quiet_env({"PREFECT_HOME": str(self.home), "PREFECT_UI_ENABLED": "0",
+                          "PREFECT__SERVER_EPHEMERAL": "1", "PREFECT__SERVER_FINAL": "1"})
         self.process = ManagedProcess("prefect-api", cmd, env, self.home / "api-server.log", f"{url}/api",
                                       _http_ok(f"{url}/api/health", b"true"), cwd=self.home, die_with_parent=True)
 
@@ -442,6 +446,9 @@ class FlowAPIServer:
         from prefect.settings import PREFECT_API_URL, temporary_settings
 
         self.wait_healthy(float(os.environ.get("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "300")))
+        if self.database == "fresh":  # migrated just now, no flow has run yet: the next fresh home's start
+            prefect_template.save(self.home)
+            self.database = "existing"
         before = os.environ.get("PREFECT_API_URL")
         os.environ["PREFECT_API_URL"] = self.url
         try:

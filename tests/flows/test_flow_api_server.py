@@ -94,3 +94,61 @@ def test_a_server_that_keeps_exiting_is_respawned_then_reported(tmp_path, monkey
     with pytest.raises(servers.ServerError, match=r"^the Prefect API server exited with code 1; see .*api-server.log$"):
         api.wait_healthy(30)
     assert len(pids) == 3  # started three times in all, on fresh ports
+
+
+def _rows(db: Path, table: str) -> int:
+    import sqlite3
+
+    with sqlite3.connect(db) as con:
+        return con.execute(f"SELECT count(*) FROM {table}").fetchone()[0]
+
+
+def test_a_fresh_home_makes_the_template_and_the_next_fresh_home_starts_from_it(tmp_path, monkeypatch):
+    from flows import prefect_template
+
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    monkeypatch.setenv("COMBOU_CACHE_DIR", str(tmp_path / "cache"))
+    first = FlowAPIServer(tmp_path / "a")
+    try:
+        assert first.database == "fresh" and not prefect_template.template_path().exists()
+        with first.ready():
+            pass
+    finally:
+        first.stop()
+    tpl = prefect_template.template_path()
+    assert tpl.parent == tmp_path / "cache" and _rows(tpl, "alembic_version") == 1
+    assert _rows(tpl, "block_type") > 0 and _rows(tpl, "flow_run") == 0
+    assert sorted(p.name for p in tpl.parent.iterdir()) == [tpl.name]  # no temporary files left
+
+    second = FlowAPIServer(tmp_path / "b")
+    try:
+        assert second.database == "seeded" and (tmp_path / "b" / "prefect.db").exists()
+        with second.ready():
+            from prefect import flow
+
+            @flow
+            def add(a: int, b: int) -> int:
+                return a + b
+
+            assert add(2, 3) == 5  # a flow runs against the seeded database
+    finally:
+        second.stop()
+    assert _rows(tmp_path / "b" / "prefect.db", "flow_run") == 1
+    assert _rows(tpl, "flow_run") == 0  # the template is never written by a seeded home
+
+
+def test_seeding_never_replaces_a_database_and_ignores_a_broken_template(tmp_path, monkeypatch):
+    from flows import prefect_template
+
+    monkeypatch.setenv("COMBOU_CACHE_DIR", str(tmp_path / "cache"))
+    home = tmp_path / "home"
+    home.mkdir()
+    assert prefect_template.seed(home) == "fresh"  # no template yet
+    tpl = prefect_template.template_path()
+    tpl.parent.mkdir()
+    tpl.write_bytes(b"not a sqlite database")
+    assert prefect_template.seed(home) == "fresh" and sorted(home.iterdir()) == []
+    (home / "prefect.db").write_bytes(b"theirs")
+    assert prefect_template.seed(home) == "existing" and (home / "prefect.db").read_bytes() == b"theirs"
+    monkeypatch.setenv("PREFECT_API_DATABASE_CONNECTION_URL", "postgresql+asyncpg://db/prefect")
+    assert prefect_template.seed(tmp_path / "elsewhere") == "existing"  # not the default sqlite database
