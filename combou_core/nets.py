@@ -56,9 +56,10 @@ class _ReluEnsembleQ(torch.autograd.Function):
     Same math as the module path, float rounding aside, with three savings:
       * rows run in cache-sized chunks (_CHUNK_BYTES), through forward and through backward;
       * the head runs as one-row GEMMs (Qᵀ = wᵀhᵀ, dwᵀ = dQᵀh; a one-column GEMM, Q = hw, runs at
-        ~1 GFLOP/s on CPU), and its input gradient is never formed: the last hidden layer's gradient is the ReLU mask applied
-        to the broadcast dL/dQ, and the head weights w are folded into that layer's weight, bias and
-        input gradients (dL/dpre = mask·dL/dQ·w, so dW = (hᵀ mask·dL/dQ)·w and dh = (mask·dL/dQ)(W·w)ᵀ);
+        ~1 GFLOP/s on CPU), and its input gradient is never formed: the last hidden layer's gradient
+        is the ReLU mask applied to the broadcast dL/dQ, and the head weights w are folded into that
+        layer's weight, bias and input gradients (dL/dpre = mask·dL/dQ·w, so dW = (hᵀ mask·dL/dQ)·w
+        and dh = (mask·dL/dQ)(W·w)ᵀ);
       * weight gradients are only computed for inputs that require them: `frozen` passes (the actor
         loss, where only dQ/da matters) hand in detached weights and pay for the input gradient only.
     Inputs: x (N, in) shared by all members or (E, N, in), then W1, b1, ..., W_head, b_head as stored
@@ -80,8 +81,8 @@ class _ReluEnsembleQ(torch.autograd.Function):
                 out = act[:, s:t]
                 torch.baddbmm(b, h, W, out=out)
                 h = out.relu_()
-            q_parts.append(torch.baddbmm(bs[-1], w_head_t, h.transpose(1, 2)))  # Qᵀ = wᵀhᵀ: (E, 1, rows)
-        q = torch.cat(q_parts, 2).view(E, N)
+            q_parts.append(torch.baddbmm(bs[-1], w_head_t, h.transpose(1, 2)).view(E, t - s))  # Qᵀ = wᵀhᵀ
+        q = torch.cat(q_parts, 1)  # (E, N); a new tensor, not a view, so callers may modify it in place
         ctx.shared_input = x.dim() == 2
         ctx.save_for_backward(*acts, *params)
         return q
