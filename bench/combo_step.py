@@ -93,8 +93,7 @@ def step_gemms(tr) -> list[tuple]:
 
 def count_flops_once(tr, step_fn) -> int:
     """FlopCounterMode over one real step. It knows mm/addmm/bmm/baddbmm; the in-place accumulating
-    baddbmm_ (the critics' chunked weight gradients) and any matrix-vector products are added here
-    with the same 2·M·K·N rule."""
+    baddbmm_ (the critics' chunked weight and bias gradients) is added here with the same 2·M·K·N rule."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -103,14 +102,7 @@ def count_flops_once(tr, step_fn) -> int:
     def baddbmm_flop(self_shape, a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
         return 2 * a_shape[0] * a_shape[1] * a_shape[2] * b_shape[2]
 
-    def mv_flop(a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
-        return 2 * a_shape[0] * a_shape[1]
-
-    def addmv_flop(self_shape, a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
-        return 2 * a_shape[0] * a_shape[1]
-
-    mapping = {aten.baddbmm_: baddbmm_flop, aten.mv: mv_flop, aten.addmv: addmv_flop, aten.addmv_: addmv_flop}
-    with FlopCounterMode(display=False, custom_mapping=mapping) as fc:
+    with FlopCounterMode(display=False, custom_mapping={aten.baddbmm_: baddbmm_flop}) as fc:
         step_fn()
     return int(fc.get_total_flops())
 

@@ -17,14 +17,20 @@ import ctypes
 import os
 import sys
 
+import torch
+
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # from glibc's malloc.h
 _applied: bool | None = None
 
 
-def keep_freed_memory(trim_bytes: int = 512 << 20, mmap_bytes: int = 32 << 20) -> bool:
-    """Fix glibc's mmap threshold (blocks up to `mmap_bytes`, glibc's maximum 32 MiB, come from the
-    heap) and trim threshold. Idempotent; returns whether the settings are in effect."""
+def keep_freed_memory(device: str | torch.device = "cpu", trim_bytes: int = 512 << 20,
+                      mmap_bytes: int = 32 << 20) -> bool:
+    """For a trainer on `device`: on CPU, fix glibc's mmap threshold (blocks up to `mmap_bytes`,
+    glibc's maximum 32 MiB, come from the heap) and trim threshold; elsewhere nothing. Idempotent;
+    returns whether the settings are in effect."""
     global _applied
+    if torch.device(device).type != "cpu":
+        return False
     if _applied is not None:
         return _applied
     _applied = False

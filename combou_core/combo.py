@@ -65,8 +65,7 @@ class ComboTrainer:
         self.data, self.cfg, self.variant, self.env_id, self.seed = data, cfg, variant, env_id, seed
         self.eval_refs = eval_refs
         self.device = torch.device(device)
-        if self.device.type == "cpu":
-            keep_freed_memory()
+        keep_freed_memory(self.device)
         self.checkpoint = Path(checkpoint) if checkpoint else None
         L = data.labeled
         if "U" in variant.batch_fractions or "U" in variant.rollout_starts:

@@ -147,8 +147,7 @@ def train_ensemble(
     """
     cfg = model.cfg
     device = x.device
-    if device.type == "cpu":
-        keep_freed_memory()
+    keep_freed_memory(device)
     gen = torch.Generator().manual_seed(seed)  # split only; sampling uses the global stream (checkpointed)
     if source is None:
         source = torch.ones(x.shape[0], dtype=torch.bool, device=device)

@@ -33,8 +33,7 @@ class OnlineRun:
                  device: str = "cpu"):
         self.env_id, self.cfg, self.seed = env_id, cfg, seed
         self.checkpoint = Path(checkpoint) if checkpoint else None
-        if torch.device(device).type == "cpu":
-            keep_freed_memory()
+        keep_freed_memory(device)
         spec = env_spec(env_id)
         torch.manual_seed(seed)
         self.agent = SAC(spec.obs_dim, spec.act_dim, spec.action_low, spec.action_high, cfg.sac, device)

@@ -43,6 +43,12 @@ def _is_migrated(path: Path) -> bool:
         return con.execute("SELECT count(*) FROM alembic_version").fetchone()[0] == 1
 
 
+def _remove_database(path: Path) -> None:
+    """A temporary database file and the -wal/-shm files sqlite may have made beside it."""
+    for f in (path, Path(f"{path}-wal"), Path(f"{path}-shm")):
+        f.unlink(missing_ok=True)
+
+
 def seed(home: Path) -> str:
     """Give `home` a copy of the template if it has no database. Returns "existing" (it had one, or it
     does not use the default database), "seeded", or "fresh" (no usable template: Prefect migrates)."""
@@ -64,8 +70,7 @@ def seed(home: Path) -> str:
     except (OSError, sqlite3.Error):
         return "fresh"
     finally:
-        for leftover in (tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm")):
-            leftover.unlink(missing_ok=True)
+        _remove_database(tmp)
     return "seeded"
 
 
@@ -87,5 +92,4 @@ def save(home: Path) -> bool:
     except (OSError, sqlite3.Error):
         return False
     finally:
-        for leftover in (tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm")):
-            leftover.unlink(missing_ok=True)
+        _remove_database(tmp)

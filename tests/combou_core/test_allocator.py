@@ -44,3 +44,12 @@ def test_no_glibc_means_no_change(fresh, monkeypatch):
 
     monkeypatch.setattr(ctypes, "CDLL", missing)
     assert allocator.keep_freed_memory() is False
+
+
+def test_a_gpu_trainer_changes_nothing(fresh, monkeypatch):
+    def no_libc(*a, **k):
+        raise AssertionError("mallopt must not be called for a non-CPU device")
+
+    monkeypatch.setattr(ctypes, "CDLL", no_libc)
+    assert allocator.keep_freed_memory("cuda:0") is False
+    assert allocator._applied is None  # a later CPU trainer still applies them
