@@ -81,12 +81,13 @@ def step_gemms(tr) -> list[tuple]:
     ad = [obs, *s.actor_hidden, 2 * act]
     cd = [obs + act, *s.critic_hidden, 1]
     g = []
-    g += linear_gemms("actor.target", ad, B, 1)                      # π(s') for the TD target, no grad
-    g += linear_gemms("actor.cons", ad, 2 * n, 1)  # π(s), π(s') for the 2n distinct states (R draws each), no grad
+    # The actor's trunk runs once over the batch's s' (no grad: the TD target and the conservative
+    # term's π(s') draws) and once over its s (with grad: the conservative term's π(s) draws, the loss).
+    g += linear_gemms("actor.next", ad, B, 1)
     g += linear_gemms("target_critic", cd, B, E)                     # Q_targ(s', a'), no grad
     g += linear_gemms("critic.td", cd, B, E, grad_w=True, grad_in=True)       # Q(s, a) of the batch
     g += linear_gemms("critic.cons", cd, 3 * n * R, E, grad_w=True, grad_in=True)  # 3R samples per state
-    g += linear_gemms("actor.loss", ad, B, 1, grad_w=True, grad_in=True)      # π(s) with grad
+    g += linear_gemms("actor.obs", ad, B, 1, grad_w=True, grad_in=True)
     g += linear_gemms("critic.actor_loss", cd, B, E, grad_in=True, grad_in_first=True)  # dQ/da only
     return g
 

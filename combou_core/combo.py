@@ -32,7 +32,7 @@ from .dynamics import ProbabilisticEnsemble
 from .envs import TerminationFn
 from .evaluation import evaluate
 from .rollout import rollout
-from .sac import SAC, Batch, ExtraCriticTerm
+from .sac import SAC, Batch, ExtraCriticTerm, PolicyOnBatch
 from .variants import VariantSpec
 
 
@@ -107,19 +107,24 @@ class ComboTrainer:
             start += n
         return Batch(*(torch.cat(p) for p in zip(*parts))), slices
 
-    def conservative_term(self, batch: Batch, slices: dict[str, slice]) -> ExtraCriticTerm:
+    def conservative_term(self, batch: Batch, slices: dict[str, slice],
+                          pi: Optional[PolicyOnBatch] = None) -> ExtraCriticTerm:
         """The conservative term: its 3R sampled actions per push-down state (detached), to go through
-        the critics with the batch, and its loss on their Q values."""
+        the critics with the batch, and its loss on their Q values. `pi`: the step's actor outputs at
+        the batch's states (`SAC.update` passes them); without it the actor runs here."""
         cfg, v = self.cfg, self.variant
         R = cfg.num_repeat
-        obs = torch.cat([batch.obs[slices[s]] for s in v.push_down])
-        next_obs = torch.cat([batch.next_obs[slices[s]] for s in v.push_down])
+        rows = lambda x: torch.cat([x[slices[s]] for s in v.push_down])  # noqa: E731
+        obs = rows(batch.obs)
         n = obs.shape[0]
         with torch.no_grad():
+            if pi is None:
+                pi = PolicyOnBatch(self.agent.actor.dist(batch.obs), self.agent.actor.dist(batch.next_obs))
+            # π(·|s) and π(·|s'), R draws for each push-down state, from the batch's trunk outputs.
+            mean = torch.cat([rows(pi.obs[0]), rows(pi.next_obs[0])])
+            log_std = torch.cat([rows(pi.obs[1]), rows(pi.next_obs[1])])
+            acts, logps = self.agent.actor.sample(mean, log_std, repeat=R)
             obs_rep = obs.repeat_interleave(R, 0)
-            # π(·|s) and π(·|s') samples in one actor pass over the 2n distinct states, R draws each
-            # (the trunk does not run on the R-fold repeated rows).
-            acts, logps = self.agent.actor(torch.cat([obs, next_obs]), repeat=R)
             rand = self.low + (self.high - self.low) * torch.rand(n * R, self.low.shape[0], device=self.device)
             all_act = torch.cat([rand, acts])  # [uniform | π(s) | π(s')], each n·R rows
             correction = torch.cat([self.log_uniform_density.expand(n * R), logps])
@@ -151,7 +156,7 @@ class ComboTrainer:
 
     def _eager_step(self) -> dict[str, torch.Tensor]:
         batch, slices = self.sample_batch()
-        return self.agent.update(batch, self.conservative_term(batch, slices))
+        return self.agent.update(batch, lambda pi: self.conservative_term(batch, slices, pi))
 
     def _graph_key(self) -> tuple[int, ...]:
         # The buffer sizes are the bounds of the index draws, baked into a captured graph.

@@ -203,30 +203,34 @@ class TanhGaussianActor(nn.Module):
         self.register_buffer("action_bias", (high + low) / 2)
         self.act_dim = act_dim
 
-    def _dist(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def dist(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Gaussian's mean and clamped log-std at `obs` (one trunk pass), for `sample`."""
         mean, log_std = self.trunk(obs).chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def forward(self, obs: torch.Tensor, repeat: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
-        """A reparameterised sample and its log-density (shape (B,)). With `repeat` = R: R independent
-        samples per row, row i's at i·R … i·R+R−1 (as for `obs.repeat_interleave(R, 0)`, same draws),
-        from one trunk pass over the B distinct rows."""
-        mean, log_std = self._dist(obs)
+        """A reparameterised sample and its log-density (shape (B,)); see `sample`."""
+        return self.sample(*self.dist(obs), repeat=repeat)
+
+    def sample(self, mean: torch.Tensor, log_std: torch.Tensor, repeat: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised sample from `dist`'s output and its log-density (shape (B,)). With
+        `repeat` = R: R independent samples per row, row i's at i·R … i·R+R−1 (as for
+        `obs.repeat_interleave(R, 0)`, same draws), from the B rows' one trunk pass."""
         if repeat != 1:
             mean, log_std = mean.repeat_interleave(repeat, 0), log_std.repeat_interleave(repeat, 0)
-        std = log_std.exp()
         noise = torch.randn_like(mean)
-        u = mean + std * noise
-        # log N(u; μ, σ) summed over dims, then the tanh and scale Jacobians (numerically stable form).
-        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-        log_prob = log_prob - torch.log(self.action_scale).sum()
-        return torch.tanh(u) * self.action_scale + self.action_bias, log_prob
+        u = mean + log_std.exp() * noise
+        # log N(u; μ, σ) − log|d tanh(u)/du| − log scale, summed over dims, with the Gaussian's and the
+        # tanh Jacobian's constants (−½log 2π and −2 log 2 per dim) taken out of the per-element sum:
+        # log(1 − tanh²u) = 2(log 2 − u − softplus(−2u)), the numerically stable form.
+        per_dim = 2 * (u + F.softplus(-2 * u)) - log_std - 0.5 * noise.square()
+        const = self.act_dim * (0.5 * math.log(2 * math.pi) + 2 * math.log(2)) + torch.log(self.action_scale).sum()
+        return torch.tanh(u) * self.action_scale + self.action_bias, per_dim.sum(-1) - const
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
         if deterministic:
-            mean, _ = self._dist(obs)
+            mean, _ = self.dist(obs)
             return torch.tanh(mean) * self.action_scale + self.action_bias
         return self.forward(obs)[0]
 

@@ -25,6 +25,15 @@ class Batch(NamedTuple):
     done: torch.Tensor  # (B,) float, 1 where the transition terminated (not truncated)
 
 
+class PolicyOnBatch(NamedTuple):
+    """The actor's Gaussian, (mean, log-std), at the batch's states: one trunk pass per step over `obs`
+    (its graph kept for the actor loss) and one over `next_obs` (no graph). The TD target, an extra
+    term's samples and the actor loss all draw from these, so no state goes through the actor twice."""
+
+    obs: tuple[torch.Tensor, torch.Tensor]
+    next_obs: tuple[torch.Tensor, torch.Tensor]
+
+
 class ExtraCriticTerm(NamedTuple):
     """A term added to the critic loss (COMBO's conservative term). Its rows (obs, act), if any, go
     through the critics in the same pass as the batch's; `loss(q, q_rows)` gets both Q tensors, (E, B)
@@ -55,38 +64,46 @@ class SAC(nn.Module):
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.exp().detach()
 
-    def td_target(self, batch: Batch) -> torch.Tensor:
+    def td_target(self, batch: Batch, next_dist: Optional[tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
+        """r + γ(1 − done)·min_e Q_targ(s', a'), a' ~ π(·|s'); `next_dist`: the actor's `dist` at s'."""
         with torch.no_grad():
-            next_act, next_logp = self.actor(batch.next_obs)
+            next_act, next_logp = self.actor.sample(*(next_dist or self.actor.dist(batch.next_obs)))
             q_next = self.critic_target(batch.next_obs, next_act).min(0).values
             if not self.cfg.deterministic_backup:
                 q_next = q_next - self.alpha * next_logp
             return batch.rew + self.cfg.gamma * (1.0 - batch.done) * q_next
 
-    def update(self, batch: Batch, extra: Optional[ExtraCriticTerm] = None) -> dict[str, torch.Tensor]:
-        """One gradient step on critics, actor and alpha. Returns detached metric tensors."""
-        target = self.td_target(batch)
+    def update(self, batch: Batch,
+               extra: Optional[Callable[[PolicyOnBatch], ExtraCriticTerm]] = None) -> dict[str, torch.Tensor]:
+        """One gradient step on critics, actor and alpha. `extra` builds a term added to the critic
+        loss from the step's `PolicyOnBatch`. Returns detached metric tensors."""
+        with torch.no_grad():
+            next_dist = self.actor.dist(batch.next_obs)
+        pi = PolicyOnBatch(self.actor.dist(batch.obs), next_dist)
+        target = self.td_target(batch, pi.next_obs)
+        term = extra(pi) if extra is not None else None
         q_rows = None
-        if extra is not None and extra.obs is not None:
+        if term is not None and term.obs is not None:
             # One critic pass over the batch and the extra rows (fewer, larger GEMMs; one backward).
-            q_all = self.critic(torch.cat([batch.obs, extra.obs]), torch.cat([batch.act, extra.act]))
+            q_all = self.critic(torch.cat([batch.obs, term.obs]), torch.cat([batch.act, term.act]))
             q, q_rows = q_all[:, : batch.obs.shape[0]], q_all[:, batch.obs.shape[0]:]
         else:
             q = self.critic(batch.obs, batch.act)  # (E, B)
         td_loss = (q - target.unsqueeze(0)).pow(2).mean(1).sum()
         critic_loss = td_loss
         metrics: dict[str, torch.Tensor] = {}
-        if extra is not None:
-            extra_loss, extra_metrics = extra.loss(q, q_rows)
+        if term is not None:
+            extra_loss, extra_metrics = term.loss(q, q_rows)
             critic_loss = critic_loss + extra_loss
             metrics.update(extra_metrics)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
-        # Actor: gradients flow through Q into the actions only; `frozen` and `inputs=` keep the critic's
-        # weight gradients from being computed at all.
-        act_pi, logp = self.actor(batch.obs)
+        # Actor: a fresh draw from the step's trunk pass at s (the actor has not changed since). Gradients
+        # flow through Q into the actions only; `frozen` and `inputs=` keep the critic's weight
+        # gradients from being computed at all.
+        act_pi, logp = self.actor.sample(*pi.obs)
         q_pi = self.critic(batch.obs, act_pi, frozen=True).min(0).values
         actor_loss = (self.alpha * logp - q_pi).mean()
         self.actor_opt.zero_grad(set_to_none=True)

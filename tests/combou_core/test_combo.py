@@ -42,8 +42,11 @@ class StateCritic(nn.Module):
 class StateActor(nn.Module):
     """Actions 0 with log π = s[1]: the π(s) and π(s') corrections are the states' second coordinate."""
 
-    def forward(self, obs, repeat=1):
-        return torch.zeros(obs.shape[0] * repeat, 1), obs[:, 1].repeat_interleave(repeat)
+    def dist(self, obs):
+        return torch.zeros(obs.shape[0], 1), obs[:, 1:2]
+
+    def sample(self, mean, log_std, repeat=1):
+        return torch.zeros(mean.shape[0] * repeat, 1), log_std[:, 0].repeat_interleave(repeat)
 
 
 @pytest.mark.parametrize("temperature", [1.0, 0.5])

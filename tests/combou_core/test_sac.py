@@ -30,7 +30,7 @@ def test_actor_log_prob_is_the_squashed_gaussian_density():
     obs = torch.randn(500, 3)
     torch.manual_seed(1)
     act, logp = actor(obs)
-    mean, log_std = actor._dist(obs)
+    mean, log_std = actor.dist(obs)
     torch.manual_seed(1)
     u = mean + log_std.exp() * torch.randn_like(mean)
     scale, bias = torch.tensor([1.0, 2.0]), torch.tensor([1.0, 1.0])
@@ -49,9 +49,9 @@ def test_actor_log_std_is_clamped():
     actor = TanhGaussianActor(2, 1, (4,), (-1.0,), (1.0,))
     with torch.no_grad():
         actor.trunk[-1].bias.copy_(torch.tensor([0.0, 50.0]))
-        _, hi = actor._dist(torch.zeros(1, 2))
+        _, hi = actor.dist(torch.zeros(1, 2))
         actor.trunk[-1].bias.copy_(torch.tensor([0.0, -50.0]))
-        _, lo = actor._dist(torch.zeros(1, 2))
+        _, lo = actor.dist(torch.zeros(1, 2))
     assert float(hi.max()) <= LOG_STD_MAX and float(lo.min()) >= LOG_STD_MIN
 
 
@@ -147,7 +147,7 @@ def test_update_steps_every_part():
         torch.testing.assert_close(q, sac.critic(batch.obs, batch.act))
         return q_rows.sum() * 0.0, {"extra/metric": torch.tensor(3.0)}
 
-    m = sac.update(batch, ExtraCriticTerm(rows_obs, rows_act, extra_loss))
+    m = sac.update(batch, lambda pi: ExtraCriticTerm(rows_obs, rows_act, extra_loss))
     assert calls == [((2, 32), (2, 5))]  # the batch's Q(s, a) and the extra rows', of every critic
     for k in ("loss/critic", "loss/td", "loss/actor", "q/data", "alpha", "entropy", "extra/metric"):
         assert isinstance(m[k], torch.Tensor) and not m[k].requires_grad, k
