@@ -41,7 +41,11 @@ class LoopEnsemble:
         import torch
         from torch import nn
 
-        from combou_core.nets import make_adam
+        from combou_core.nets import _silu_, make_adam
+
+        class SiLU(nn.Module):  # the batched model's activation
+            def forward(self, x):
+                return _silu_(x)
 
         self.cfg, self.out_dim = cfg, out_dim
         self.members = []
@@ -49,18 +53,24 @@ class LoopEnsemble:
             dims = [in_dim, *cfg.hidden]
             mods = []
             for a, b in zip(dims[:-1], dims[1:]):
-                mods += [nn.Linear(a, b), nn.SiLU()]
+                mods += [nn.Linear(a, b), SiLU()]
             mods.append(nn.Linear(dims[-1], 2 * out_dim))
             self.members.append(nn.Sequential(*mods))
         self.max_logvar = nn.Parameter(torch.full((out_dim,), 0.5))
         self.min_logvar = nn.Parameter(torch.full((out_dim,), -10.0))
-        params = [p for m in self.members for p in m.parameters()] + [self.max_logvar, self.min_logvar]
-        self.opt = make_adam(params, cfg.lr)  # the same (fused) Adam as the batched model
+        # The same (fused) Adam as the batched model, with the same per-layer decay as L2 weight_decay.
+        linears = [[mod for mod in m if isinstance(mod, nn.Linear)] for m in self.members]
+        groups = [{"params": [lin[i].weight for lin in linears], "weight_decay": wd}
+                  for i, wd in enumerate(cfg.weight_decay)]
+        rest = [lin[i].bias for lin in linears for i in range(len(cfg.weight_decay))]
+        groups.append({"params": rest + [self.max_logvar, self.min_logvar], "weight_decay": 0.0})
+        self.opt = make_adam(groups, cfg.lr)
         self.in_mean = torch.zeros(in_dim)
         self.in_std = torch.ones(in_dim)
 
     def loss(self, x, y):
-        """x, y: (E, B, ·) one bootstrap batch per member; same loss as ProbabilisticEnsemble.loss."""
+        """x, y: (E, B, ·) one bootstrap batch per member; same loss as ProbabilisticEnsemble.loss (the
+        decay is in the optimizer)."""
         import torch.nn.functional as F
 
         total = 0.0
@@ -70,8 +80,6 @@ class LoopEnsemble:
             logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
             logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
             total = total + ((mean - y[e]).pow(2) * (-logvar).exp() + logvar).mean()
-            lin = [mod for mod in m if hasattr(mod, "weight")]
-            total = total + sum(wd * 0.5 * l.weight.pow(2).sum() for wd, l in zip(self.cfg.weight_decay, lin))
         return total + self.cfg.logvar_loss_coef * (self.max_logvar.sum() - self.min_logvar.sum())
 
     def step(self, x, y):
@@ -134,7 +142,7 @@ def worker(args) -> dict:
 
     # 2. Batched ensemble step vs a Python loop over members: same data, alternating blocks.
     batched = ProbabilisticEnsemble(OBS_DIM + ACT_DIM, OBS_DIM, cfg)
-    bopt = make_adam(batched.parameters(), cfg.lr)
+    bopt = batched.optimizer()
     loop = LoopEnsemble(OBS_DIM + ACT_DIM, OBS_DIM, cfg)
 
     def batch():

@@ -83,16 +83,28 @@ class ProbabilisticEnsemble(nn.Module):
         return torch.cat(outs) if outs else x.new_zeros(0, self.out_dim)
 
     def decay_loss(self) -> torch.Tensor:
+        """Σ_layers wd·½‖W‖²: the per-layer weight decay as a loss value (training applies its gradient
+        in `optimizer()` instead)."""
         return sum(wd * 0.5 * layer.weight.pow(2).sum()
                    for wd, layer in zip(self.cfg.weight_decay, self.net.layers))
 
     def loss(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """Gaussian NLL (without constants), per member averaged, summed over members, plus bounds and decay."""
+        """Gaussian NLL (without constants), per member averaged, summed over members, plus the logvar
+        bounds term. The weight decay is not in it: `optimizer()` applies it."""
         mean, logvar = self(x)
         inv_var = (-logvar).exp()
         nll = ((mean - y).pow(2) * inv_var + logvar).mean(dim=(1, 2)).sum()
-        bounds = self.cfg.logvar_loss_coef * (self.max_logvar.sum() - self.min_logvar.sum())
-        return nll + bounds + self.decay_loss()
+        return nll + self.cfg.logvar_loss_coef * (self.max_logvar.sum() - self.min_logvar.sum())
+
+    def optimizer(self) -> torch.optim.Adam:
+        """Adam for `loss`, with each layer's weight decay as that weight's L2 `weight_decay`: Adam adds
+        wd·W to the gradient, which is the gradient of `decay_loss`, so the update is the same as for
+        `loss + decay_loss` (float rounding aside), without its per-step autograd ops (~1.8 ms of a
+        31 ms step on 2 threads, measured)."""
+        weights = [layer.weight for layer in self.net.layers]
+        rest = [p for p in self.parameters() if all(p is not w for w in weights)]
+        groups = [{"params": [w], "weight_decay": wd} for w, wd in zip(weights, self.cfg.weight_decay)]
+        return make_adam(groups + [{"params": rest, "weight_decay": 0.0}], self.cfg.lr)
 
     @torch.no_grad()
     def member_mse(self, x: torch.Tensor, y: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
@@ -162,7 +174,7 @@ def train_ensemble(
     epoch_size = cfg.epoch_size or sum(s.x.shape[0] for s in sources)
     steps = math.ceil(epoch_size / B)
     counts = _split_counts(B, weights)
-    opt = make_adam(model.parameters(), cfg.lr)
+    opt = model.optimizer()
 
     def holdout() -> torch.Tensor:
         per = [model.member_mse(s.x_hold, s.y_hold) if s.x_hold.shape[0] else None for s in sources]
@@ -199,6 +211,8 @@ def train_ensemble(
             opt.step()
             loss_sum += loss.detach()
         epoch += 1
+        with torch.no_grad():  # the decay's value at the epoch's end (its gradient is in the optimizer)
+            train_loss = float(loss_sum) / steps + float(model.decay_loss())
         cur = holdout()
         improved = (best - cur) / best.clamp_min(1e-12) > cfg.improvement
         if bool(improved.any()):
@@ -210,7 +224,7 @@ def train_ensemble(
         else:
             since += 1
         metrics = {"epoch": epoch, f"{name}/holdout_mse": float(cur.min()),
-                   f"{name}/holdout_mse_mean": float(cur.mean()), f"{name}/train_loss": float(loss_sum) / steps}
+                   f"{name}/holdout_mse_mean": float(cur.mean()), f"{name}/train_loss": train_loss}
         check_finite(name, epoch, {k: v for k, v in metrics.items() if k != "epoch"})
         if checkpoint and epoch % checkpoint_every == 0:
             atomic_save({"model": model.state_dict(), "opt": opt.state_dict(), "best": best,

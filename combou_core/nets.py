@@ -157,7 +157,7 @@ class EnsembleMLP(nn.Module):
         super().__init__()
         dims = [in_dim, *hidden, out_dim]
         self.layers = nn.ModuleList(EnsembleLinear(ensemble, a, b) for a, b in zip(dims[:-1], dims[1:]))
-        self.act = {"relu": _relu_, "swish": F.silu}[activation]
+        self.act = {"relu": _relu_, "swish": _silu_}[activation]
         self.ensemble = ensemble
         # ReLU members with a one-unit head (the critics) run through _ReluEnsembleQ on CPU.
         self.fused_q = activation == "relu" and out_dim == 1 and len(hidden) > 0
@@ -175,6 +175,34 @@ class EnsembleMLP(nn.Module):
         for layer in self.layers[:-1]:
             x = self.act(layer(x, members))
         return self.layers[-1](x, members)
+
+
+class _SiLUKeepDerivative(torch.autograd.Function):
+    """y = x·σ(x) whose forward also forms dy/dx = σ + y(1 − σ) while σ is in cache, in x's buffer;
+    the backward is then one multiply. torch's silu backward recomputes σ, an exp per element, which
+    is compute-bound on this CPU. Dynamics step (7 × 4×200, batch 256), alternating processes: 1
+    thread 49.1-49.3 → 46.9 ms, 2 threads 31.2 → 29.3 (with the decay moved into Adam as well)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        s = torch.sigmoid(x)
+        y = x * s
+        ctx.save_for_backward(torch.mul(y, s, out=x).neg_().add_(y).add_(s))  # σ + y − yσ, in place of x
+        return y
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (dydx,) = ctx.saved_tensors
+        return grad * dydx
+
+
+def _silu_(x: torch.Tensor) -> torch.Tensor:
+    """SiLU of a linear layer's fresh output, which it consumes (its buffer is reused: nothing else
+    holds it, and the layer's backward does not need it)."""
+    if x.requires_grad and x.device.type == "cpu":
+        return _SiLUKeepDerivative.apply(x)
+    return F.silu(x)  # inference, and GPUs (where silu's fused backward is one cheap kernel)
 
 
 def _relu_(x: torch.Tensor) -> torch.Tensor:
@@ -249,11 +277,13 @@ class CriticEnsemble(nn.Module):
 
 
 def make_adam(params, lr: float) -> torch.optim.Adam:
-    """Adam; the fused kernel where torch has one for the parameters' device (CPU, CUDA): one pass
-    over all parameters instead of ~10 ops per tensor (measured on CPU: 1.7 ms against 4.8 ms per step
-    for the paper-size actor and critics). Same update rule, float rounding aside."""
+    """Adam over parameters or param groups; the fused kernel where torch has one for the parameters'
+    device (CPU, CUDA): one pass over all parameters instead of ~10 ops per tensor (measured on CPU:
+    1.7 ms against 4.8 ms per step for the paper-size actor and critics). Same update rule, float
+    rounding aside."""
     params = list(params)
-    fused = all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in params)
+    tensors = [p for g in params for p in g["params"]] if params and isinstance(params[0], dict) else params
+    fused = all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in tensors)
     return torch.optim.Adam(params, lr=lr, fused=fused or None)
 
 

@@ -12,6 +12,7 @@ import torch
 from combou_core.checkpoint import DivergenceError
 from combou_core.config import EnsembleConfig
 from combou_core.dynamics import ProbabilisticEnsemble, _split_counts, train_ensemble
+from combou_core import nets
 from combou_core.nets import EnsembleLinear, EnsembleMLP
 
 NOISE_STD = torch.tensor([0.1, 0.3])
@@ -97,6 +98,64 @@ def test_ensemble_members_are_independent():
 
 
 # --- learning a known system -------------------------------------------------------------------------
+def test_swish_members_match_torch_silu_in_values_and_gradients():
+    """The CPU training path's SiLU (derivative formed in the forward, in the pre-activation's buffer)
+    against F.silu through autograd: outputs, weight and input gradients."""
+    torch.manual_seed(0)
+    net = EnsembleMLP(3, 4, 2, (16, 16), "swish").double()
+    x = torch.randn(3, 50, 4, dtype=torch.float64, requires_grad=True)
+
+    def run(silu):
+        net.act = silu
+        net.zero_grad()
+        x.grad = None
+        out = net(x)
+        (out * torch.linspace(-1, 1, out.numel(), dtype=out.dtype).view_as(out)).sum().backward()
+        return out.detach(), [p.grad.clone() for p in net.parameters()] + [x.grad.clone()]
+
+    mine, g_mine = run(nets._silu_)
+    ref, g_ref = run(torch.nn.functional.silu)
+    torch.testing.assert_close(mine, ref)
+    for a, b in zip(g_mine, g_ref):
+        torch.testing.assert_close(a, b)
+    with torch.no_grad():  # inference takes torch's silu, and leaves its input alone
+        h = torch.randn(5, 7)
+        torch.testing.assert_close(nets._silu_(h), torch.nn.functional.silu(h))
+
+
+def test_the_optimizer_applies_the_per_layer_decay():
+    """One step of `optimizer()` on `loss` equals one plain-Adam step on `loss + decay_loss` (the L2
+    gradient wd·W added inside Adam), and a decay of 0 changes the step."""
+    torch.manual_seed(0)
+    cfg = EnsembleConfig(ensemble_size=3, elites=2, hidden=(8, 8), weight_decay=(0.3, 0.1, 0.5), lr=1e-2)
+    a = ProbabilisticEnsemble(4, 2, cfg)
+    b = ProbabilisticEnsemble(4, 2, cfg)
+    b.load_state_dict(a.state_dict())
+    x, y = torch.randn(3, 20, 4), torch.randn(3, 20, 2)
+    opt_a = a.optimizer()
+    opt_b = torch.optim.Adam(b.parameters(), lr=1e-2)
+    for _ in range(3):
+        opt_a.zero_grad()
+        a.loss(x, y).backward()
+        opt_a.step()
+        opt_b.zero_grad()
+        (b.loss(x, y) + b.decay_loss()).backward()
+        opt_b.step()
+    for (k, pa), pb in zip(a.named_parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=k)
+    assert float(a.decay_loss().detach()) > 0
+    c = ProbabilisticEnsemble(4, 2, cfg.replace(weight_decay=(0.0, 0.0, 0.0)))
+    c.load_state_dict(b.state_dict())
+    opt_c = c.optimizer()
+    opt_c.zero_grad()
+    c.loss(x, y).backward()
+    opt_c.step()
+    opt_a.zero_grad()
+    a.loss(x, y).backward()
+    opt_a.step()
+    assert not torch.allclose(a.net.layers[0].weight, c.net.layers[0].weight)
+
+
 def test_learns_linear_gaussian_system_to_the_noise_floor():
     gen = torch.Generator().manual_seed(0)
     A = torch.randn(3, 2, generator=gen) * 0.5
