@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Iterator, Optional
 
@@ -191,7 +192,11 @@ def train_ensemble(
     if checkpoint and Path(checkpoint).exists():
         st = safe_load(checkpoint, map_location=device)
         model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
+        try:
+            opt.load_state_dict(st["opt"])
+        except ValueError:  # saved before the decay moved into the optimizer's param groups
+            warnings.warn(f"{name}: the checkpoint's optimizer state has an older layout; the model and "
+                          f"its epoch resume, Adam's moments restart", stacklevel=2)
         best, best_state = st["best"], st["best_state"]
         epoch, since = int(st["epoch"]), int(st["since"])
         set_rng_state(st["rng"])

@@ -16,6 +16,7 @@ from combou_core.checkpoint import atomic_save, safe_load
 from combou_core.combo import ComboTrainer
 from combou_core.config import EnsembleConfig, OnlineSACConfig, SACConfig
 from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
+from combou_core.nets import make_adam
 from combou_core.online import OnlineRun
 from combou_core.sac import SAC
 from combou_core.variants import VARIANTS
@@ -199,3 +200,21 @@ def test_online_run_resume_equals_the_uninterrupted_run(tmp_path):
     assert resumed.train_returns == straight.train_returns
     for k, v in straight.agent.state_dict().items():
         assert torch.equal(v, resumed.agent.state_dict()[k]), k
+
+
+def test_train_ensemble_resumes_a_checkpoint_with_the_older_optimizer_layout(tmp_path):
+    """A checkpoint whose Adam state has one param group (before the decay moved into the optimizer)
+    resumes the model and its epoch, with a warning that Adam's moments restart."""
+    x, y = ensemble_data()
+    ckpt = tmp_path / "dyn-train.pt"
+    model = ProbabilisticEnsemble(3, 2, TINY_ENSEMBLE)
+    for m in train_ensemble(model, x, y, seed=2, checkpoint=ckpt, checkpoint_every=1):
+        if m["epoch"] == 2:
+            break
+    st = safe_load(ckpt)
+    st["opt"] = make_adam(model.parameters(), TINY_ENSEMBLE.lr).state_dict()  # the older layout
+    atomic_save(st, ckpt)
+    fresh = ProbabilisticEnsemble(3, 2, TINY_ENSEMBLE)
+    with pytest.warns(UserWarning, match="older layout"):
+        rest = list(train_ensemble(fresh, x, y, seed=2, checkpoint=ckpt, checkpoint_every=1))
+    assert [m["epoch"] for m in rest] == list(range(3, TINY_ENSEMBLE.max_epochs + 1))
