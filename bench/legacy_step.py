@@ -10,7 +10,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from combou_core.nets import EnsembleLinear, EnsembleMLP, soft_update
+from combou_core.nets import EnsembleLinear, EnsembleMLP, _silu_, soft_update
 from combou_core.sac import Batch
 
 
@@ -20,9 +20,12 @@ def _old_linear_forward(self, x):
     return torch.baddbmm(self.bias, x, self.weight)
 
 
-def _old_mlp_forward(self, x):
+def _old_mlp_forward(self, x, members=None, frozen=False):
+    # The old code had neither member selection nor frozen passes: the arguments today's callers pass
+    # are accepted and ignored (members is always None in a COMBO step).
+    swish = self.act is _silu_
     for layer in self.layers[:-1]:
-        x = F.relu(layer(x)) if self.act is not F.silu else F.silu(layer(x))
+        x = F.silu(layer(x)) if swish else F.relu(layer(x))
     return self.layers[-1](x)
 
 
