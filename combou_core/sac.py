@@ -67,7 +67,9 @@ class SAC(nn.Module):
     def td_target(self, batch: Batch, next_dist: Optional[tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
         """r + γ(1 − done)·min_e Q_targ(s', a'), a' ~ π(·|s'); `next_dist`: the actor's `dist` at s'."""
         with torch.no_grad():
-            next_act, next_logp = self.actor.sample(*(next_dist or self.actor.dist(batch.next_obs)))
+            if next_dist is None:
+                next_dist = self.actor.dist(batch.next_obs)
+            next_act, next_logp = self.actor.sample(*next_dist)
             q_next = self.critic_target(batch.next_obs, next_act).min(0).values
             if not self.cfg.deterministic_backup:
                 q_next = q_next - self.alpha * next_logp
