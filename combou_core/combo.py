@@ -129,8 +129,7 @@ class ComboTrainer:
             all_act = torch.cat([rand, acts])  # [uniform | π(s) | π(s')], each n·R rows
             correction = torch.cat([self.log_uniform_density.expand(n * R), logps])
 
-        def loss(q: torch.Tensor, q_all: Optional[torch.Tensor]):
-            assert q_all is not None
+        def loss(q: torch.Tensor, q_all: torch.Tensor):
             E = q_all.shape[0]  # q_all: (E, 3·n·R)
             values = (q_all - correction).view(E, 3, n, R).permute(0, 2, 1, 3).reshape(E, n, 3 * R)
             assert values.shape == (E, n, 3 * R), values.shape  # the logsumexp runs over 3R values per state

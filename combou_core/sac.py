@@ -35,13 +35,13 @@ class PolicyOnBatch(NamedTuple):
 
 
 class ExtraCriticTerm(NamedTuple):
-    """A term added to the critic loss (COMBO's conservative term). Its rows (obs, act), if any, go
-    through the critics in the same pass as the batch's; `loss(q, q_rows)` gets both Q tensors, (E, B)
-    and (E, rows), and returns (loss, metrics)."""
+    """A term added to the critic loss (COMBO's conservative term). Its rows (obs, act) go through the
+    critics in the same pass as the batch's; `loss(q, q_rows)` gets both Q tensors, (E, B) and
+    (E, rows), and returns (loss, metrics)."""
 
-    obs: Optional[torch.Tensor]
-    act: Optional[torch.Tensor]
-    loss: Callable[[torch.Tensor, Optional[torch.Tensor]], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+    obs: torch.Tensor
+    act: torch.Tensor
+    loss: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, dict[str, torch.Tensor]]]
 
 
 class SAC(nn.Module):
@@ -84,8 +84,7 @@ class SAC(nn.Module):
         pi = PolicyOnBatch(self.actor.dist(batch.obs), next_dist)
         target = self.td_target(batch, pi.next_obs)
         term = extra(pi) if extra is not None else None
-        q_rows = None
-        if term is not None and term.obs is not None:
+        if term is not None:
             # One critic pass over the batch and the extra rows (fewer, larger GEMMs; one backward).
             q_all = self.critic(torch.cat([batch.obs, term.obs]), torch.cat([batch.act, term.act]))
             q, q_rows = q_all[:, : batch.obs.shape[0]], q_all[:, batch.obs.shape[0]:]
