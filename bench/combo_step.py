@@ -77,7 +77,7 @@ def step_gemms(tr) -> list[tuple]:
     s = cfg.sac
     obs, act = tr.agent.obs_dim, tr.agent.act_dim
     B, R, E = s.batch_size, cfg.num_repeat, s.num_critics
-    n = sum(tr.counts[src] for src in tr.variant.push_down)
+    n = sum(tr.counts[src] for src in tr.push_down)
     ad = [obs, *s.actor_hidden, 2 * act]
     cd = [obs + act, *s.critic_hidden, 1]
     g = []
@@ -169,7 +169,7 @@ def worker(args) -> dict:
                 "head_dx_folded": head_dx_flops(tr),
                 "equal": counted == analytic - head_dx_flops(tr),
                 "main_gemm_share": sum(gemm_flops(g) for g in main) / analytic},
-            "push_down_rows": sum(tr.counts[s] for s in tr.variant.push_down),
+            "push_down_rows": sum(tr.counts[s] for s in tr.push_down),
         }
         if timer:
             rec.update({

@@ -9,7 +9,8 @@ critics go through the critic ensemble in one forward pass, together with the TD
 actions are detached (the conservative term trains the critics only).
 
 Which data feeds the TD batch, the push-down and push-up sets, and the rollout starts is the variant's
-routing (`variants.py`): the trainer only reads the table.
+routing (`variants.py`): the trainer only reads the table. `ComboConfig.push_down_states` = "batch"
+(the default, OfflineRL-Kit's `rho_s = "mix"`) widens the push-down set to every state of the batch.
 """
 
 from __future__ import annotations
@@ -61,9 +62,13 @@ def batch_counts(fractions: dict[str, float], batch_size: int) -> dict[str, int]
 class ComboTrainer:
     def __init__(self, data: ComboData, cfg: ComboConfig, variant: VariantSpec, env_id: Optional[str],
                  seed: int = 0, device: str | torch.device = "cpu", checkpoint: Optional[str | Path] = None,
-                 eval_refs: Optional[tuple[float, float]] = None):
+                 eval_refs: Optional[tuple[float, float]] = None,
+                 reference_metrics: Optional[dict[str, float]] = None):
+        """`reference_metrics`: constants logged with every epoch (e.g. `ref/data_return`, the data's
+        Monte-Carlo discounted return, to read `q/push_up` against)."""
         self.data, self.cfg, self.variant, self.env_id, self.seed = data, cfg, variant, env_id, seed
         self.eval_refs = eval_refs
+        self.reference_metrics = dict(reference_metrics or {})
         self.device = torch.device(device)
         keep_freed_memory(self.device)
         self.checkpoint = Path(checkpoint) if checkpoint else None
@@ -74,6 +79,8 @@ class ComboTrainer:
         torch.manual_seed(seed)
         self.agent = SAC(L.obs_dim, L.act_dim, data.action_low, data.action_high, cfg.sac, self.device)
         self.counts = batch_counts(variant.batch_fractions, cfg.sac.batch_size)
+        # The batch's sources whose states are pushed down (ComboConfig.push_down_states).
+        self.push_down = tuple(self.counts) if cfg.push_down_states == "batch" else variant.push_down
         r = cfg.rollout
         self.model_buffer = TransitionBuffer(r.start_states * r.horizon * r.retain, L.obs_dim, L.act_dim, self.device)
         starts = [data.labeled if s == "L" else data.unlabeled for s in variant.rollout_starts]
@@ -114,7 +121,7 @@ class ComboTrainer:
         the batch's states (`SAC.update` passes them); without it the actor runs here."""
         cfg, v = self.cfg, self.variant
         R = cfg.num_repeat
-        rows = lambda x: torch.cat([x[slices[s]] for s in v.push_down])  # noqa: E731
+        rows = lambda x: torch.cat([x[slices[s]] for s in self.push_down])  # noqa: E731
         obs = rows(batch.obs)
         n = obs.shape[0]
         with torch.no_grad():
@@ -210,6 +217,7 @@ class ComboTrainer:
             metrics = {k: float(v) / cfg.steps_per_epoch for k, v in acc.items()}  # one sync per epoch
             self._guard(metrics)
             metrics.update(roll)
+            metrics.update(self.reference_metrics)
             metrics["time/epoch_s"] = time.time() - t0
             if self.env_id and cfg.eval_episodes and (self.epoch % cfg.eval_every == 0 or self.epoch == cfg.epochs):
                 te = time.time()

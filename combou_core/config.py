@@ -167,6 +167,7 @@ class EnsembleConfig(ConfigBase):
 
 
 REWARD_ESTIMATES = ("sample", "elite_mean")  # RolloutConfig.reward
+PUSH_DOWN_STATES = ("batch", "variant")  # ComboConfig.push_down_states
 
 
 @dataclass(frozen=True)
@@ -202,6 +203,12 @@ class ComboConfig(ConfigBase):
     """Weight of the conservative term."""
     temperature: float = 1.0
     """Temperature of the push-down logsumexp."""
+    push_down_states: str = "batch"
+    """Where the conservative term pushes Q down. "batch": at every state of the critic batch (real and
+    model rows alike; OfflineRL-Kit's default `rho_s = "mix"`, the paper's COMBO base), so L's own
+    states are pushed down too and only the push-up pairs' data holds them up. "variant": only at the
+    states of the variant's `push_down` sources (model; model ∪ U for v3), the strict reading of the
+    paper's formula. The push-up pairs are the variant's `push_up` sources either way."""
     num_repeat: int = 10
     """Actions of each kind (uniform, π(s), π(s')) per push-down state: the logsumexp runs over 3×this."""
     epochs: int = 1000
@@ -228,6 +235,8 @@ class ComboConfig(ConfigBase):
         _non_negative(self, "cql_weight", "eval_episodes")
         _positive(self, "temperature", "num_repeat", "epochs", "steps_per_epoch", "eval_every",
                   "checkpoint_every", "max_abs_q")
+        _require(self.push_down_states in PUSH_DOWN_STATES, "ComboConfig.push_down_states",
+                 f"must be one of {list(PUSH_DOWN_STATES)}, got {self.push_down_states!r}")
         _require(isinstance(self.cuda_graphs, bool), "ComboConfig.cuda_graphs",
                  f"must be true or false, got {self.cuda_graphs!r}")
 

@@ -45,3 +45,23 @@ def evaluate(
         out["eval/normalized_score"] = float(np.mean(scores))
         out["eval/normalized_score_std"] = float(np.std(scores))
     return out
+
+
+def discounted_returns(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.ndarray, gamma: float) -> np.ndarray:
+    """Each row's Monte-Carlo discounted return-to-go within its episode: the reference that Q at the
+    data's (s, a) should approach. Rows are episodes in order; an episode ends at a terminal, a timeout
+    or the last row. Past a cut (timeout or last row) the episode would have gone on: its tail is
+    estimated as the episode's mean reward forever, r̄·γ^k/(1−γ), instead of counted as zero (which
+    would make a 1000-step expert episode's last ~100 rows look worthless)."""
+    rewards = np.asarray(rewards, dtype=np.float64)
+    ends = np.asarray(terminals, bool) | np.asarray(timeouts, bool)
+    out = np.empty_like(rewards)
+    start = 0
+    for end in list(np.flatnonzero(ends)) + ([len(rewards) - 1] if len(rewards) and not ends[-1] else []):
+        r = rewards[start:end + 1]
+        g = r.mean() / (1 - gamma) if not terminals[end] else 0.0
+        for i in range(len(r) - 1, -1, -1):
+            g = r[i] + gamma * g
+            out[start + i] = g
+        start = end + 1
+    return out

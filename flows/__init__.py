@@ -24,6 +24,10 @@ def configure_environment() -> None:
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")  # our own log says what each stage did
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # mlflow probes for git; none is needed
+    # MLflow's telemetry client (offline here) sets and unsets _MLFLOW_TELEMETRY_SESSION_ID in
+    # os.environ from its own thread; Prefect's settings iterate os.environ meanwhile, and the two
+    # raced into a KeyError at start-up. Disabled, MLflow starts no such thread.
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
 
 configure_environment()

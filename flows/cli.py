@@ -50,7 +50,7 @@ def _config(args):
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--profile", default="smoke", help="smoke | cpu | paper (pipeline/profiles/*.toml)")
+    p.add_argument("--profile", default="smoke", help="smoke | cpu | study | paper (pipeline/profiles/*.toml)")
     p.add_argument("--config", action="append", metavar="FILE", help="TOML or YAML file merged over the profile")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override, e.g. combo.cql_weight=1.0")
     p.add_argument("--runner", default="local", help="local | process | dask | ray")

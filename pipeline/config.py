@@ -41,7 +41,8 @@ class RunSettings(ConfigBase):
     threads: int = 1
     """torch intra-op threads per stage (1 is steady on a busy machine)."""
     final_window: int = 100
-    """`final/normalized_score` = mean eval score over this many last epochs (the paper: last 100 of 1000)."""
+    """`final/normalized_score` = mean eval score over this many last evaluations (the paper: last 100 of
+    1000 epochs, evaluated every epoch)."""
     final_eval_episodes: int = 10
     """Episodes of the evaluation stage after training."""
 

@@ -33,7 +33,7 @@ from combou_core.config import ComboConfig, EnsembleConfig
 from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
 from combou_core.envs import REF_RETURNS, env_spec, resolve_env_id, short_name, termination_fn
 from combou_core.errors import CombouError
-from combou_core.evaluation import evaluate
+from combou_core.evaluation import discounted_returns, evaluate
 from combou_core.labeling import rewards_for
 from combou_core.nets import TanhGaussianActor
 from combou_core.variants import VariantSpec
@@ -193,20 +193,33 @@ def compute_combo(call, inputs, out, ctx, scratch) -> dict:
         reward_model=ProbabilisticEnsemble.load(inputs["reward"].file("reward.pt"), ctx.device),
         terminated=termination_fn(env_id), action_low=spec.action_low, action_high=spec.action_high)
     cfg = ComboConfig.from_dict(c["combo"])
+    ref = {"ref/data_return": float(discounted_returns(L.rewards, L.terminals, L.timeouts, cfg.sac.gamma).mean())}
     trainer = ComboTrainer(data, cfg, variant, env_id, seed=c["seed"], device=ctx.device,
-                           checkpoint=scratch / "checkpoint.pt")
+                           checkpoint=scratch / "checkpoint.pt", reference_metrics=ref)
     if trainer.resumed_from:
         log.info("train_combo %s: resuming from epoch %d", call.label, trainer.resumed_from)
         for m in trainer.history:  # the tracker skips epochs it already has
             ctx.report(call.stage, m)
+    hold = int(os.environ.get("COMBOU_HOLD_AFTER_EPOCH", "0"))
     for m in _progress(trainer.run, cfg.epochs, trainer.epoch, f"COMBO {call.label}", ctx.progress):
         ctx.report(call.stage, m)
+        if hold and m["epoch"] == hold:
+            _hold(scratch)
     actor = trainer.agent.actor
     atomic_save({"state_dict": actor.state_dict(), "config": json.dumps(cfg.sac.to_dict()),
                  "obs_dim": spec.obs_dim, "act_dim": spec.act_dim}, out / "policy.pt")
     atomic_save(trainer.agent.state_dict(), out / "agent.pt")
     (out / "history.json").write_text(json.dumps(trainer.history))
     return {k: v for k, v in trainer.history[-1].items()} if trainer.history else {}
+
+
+def _hold(scratch: Path) -> None:
+    """A test hook (COMBOU_HOLD_AFTER_EPOCH=N): after epoch N is checkpointed and reported, write
+    `held` into the stage's scratch directory and wait to be killed, so kill/resume tests stop the
+    stage at a point they choose instead of after a sleep that assumes the CPU's speed."""
+    (scratch / "held").write_text(str(os.getpid()))
+    while True:
+        time.sleep(0.1)
 
 
 def _progress(run, total: int, done: int, desc: str, enabled: bool):

@@ -49,13 +49,14 @@ class StateActor(nn.Module):
         return torch.zeros(mean.shape[0] * repeat, 1), log_std[:, 0].repeat_interleave(repeat)
 
 
-@pytest.mark.parametrize("temperature", [1.0, 0.5])
-def test_conservative_loss_matches_the_formula_state_by_state(pendulum_combo_data, temperature):
+@pytest.mark.parametrize("temperature,push_down_states", [(1.0, "variant"), (0.5, "variant"), (1.0, "batch")])
+def test_conservative_loss_matches_the_formula_state_by_state(pendulum_combo_data, temperature, push_down_states):
     """T·logsumexp over each push-down state's own 3R values (uniform − log u, π(s) − log π(s),
     π(s') − log π(s')) minus the mean Q over push-up pairs, per critic, times cql_weight. A reshape that
     mixed states (OfflineRL-Kit's bug) would break the per-state grouping checked here."""
     R, w = 3, 2.5
-    tr = trainer_for(pendulum_combo_data, num_repeat=R, cql_weight=w, temperature=temperature)
+    tr = trainer_for(pendulum_combo_data, num_repeat=R, cql_weight=w, temperature=temperature,
+                     push_down_states=push_down_states)
     tr.agent.critic, tr.agent.actor = StateCritic(), StateActor()
     n = 6
     gen = torch.Generator().manual_seed(0)
@@ -70,7 +71,8 @@ def test_conservative_loss_matches_the_formula_state_by_state(pendulum_combo_dat
     expected = 0.0
     for e in range(2):
         per_state = []
-        for i in range(2, 6):
+        # b1: the model rows 2-5 only ("variant"), or every row of the batch, L's too ("batch").
+        for i in range(2 if push_down_states == "variant" else 0, 6):
             qi = (e + 1) * float(obs[i, 0])
             vals = [qi - log_u] * R + [qi - float(obs[i, 1])] * R + [qi - float(next_obs[i, 1])] * R
             per_state.append(T * math.log(sum(math.exp(v / T) for v in vals)))
@@ -96,7 +98,7 @@ def test_logsumexp_runs_over_3_num_repeat_values(pendulum_combo_data, monkeypatc
         monkeypatch.setattr(torch, "logsumexp", spy)
         tr.conservative_loss(batch, slices, tr.agent.critic(batch.obs, batch.act))
         monkeypatch.undo()
-        n_down = tr.counts["model"]  # b1 pushes down at the model rows of the batch
+        n_down = tr.cfg.sac.batch_size  # push_down_states = "batch" (the default): every row of the batch
         assert shapes == [((2, n_down, 3 * R), -1)]
 
 

@@ -42,7 +42,7 @@ def source_of(rows: torch.Tensor) -> list[str]:
     return out
 
 
-def make_trainer(variant: VariantSpec, with_u: bool = True) -> ComboTrainer:
+def make_trainer(variant: VariantSpec, with_u: bool = True, push_down_states: str = "variant") -> ComboTrainer:
     torch.manual_seed(0)
     n = 300
     L = TransitionBuffer.from_arrays(torch.randn(n, OBS), torch.rand(n, ACT) * 2 - 1, torch.randn(n, OBS),
@@ -57,7 +57,7 @@ def make_trainer(variant: VariantSpec, with_u: bool = True) -> ComboTrainer:
     base = ComboConfig()
     cfg = ComboConfig(sac=base.sac.replace(actor_hidden=(16,), critic_hidden=(16,)), num_repeat=R,
                       rollout=RolloutConfig(start_states=50, horizon=2, every=10, retain=2),
-                      epochs=1, steps_per_epoch=1, eval_episodes=0)
+                      epochs=1, steps_per_epoch=1, eval_episodes=0, push_down_states=push_down_states)
     trainer = ComboTrainer(data, cfg, variant, None, seed=0)
     m = 200
     trainer.model_buffer.add(torch.full((m, OBS), MODEL_MARK), torch.rand(m, ACT) * 2 - 1,
@@ -65,15 +65,18 @@ def make_trainer(variant: VariantSpec, with_u: bool = True) -> ComboTrainer:
     return trainer
 
 
+@pytest.mark.parametrize("push_down_states", ["variant", "batch"])
 @pytest.mark.parametrize("name", list(EXPECTED))
-def test_variant_routing(name):
+def test_variant_routing(name, push_down_states):
     counts, push_down, push_up, u_rewards, p_data, r_data = EXPECTED[name]
+    if push_down_states == "batch":  # every state of the critic batch, whatever the variant's column
+        push_down = set(counts)
     v = VARIANTS[name]
     assert get_variant(name.upper()) is v
     assert (v.u_rewards, set(v.dynamics_data), set(v.reward_data)) == (u_rewards, p_data, r_data)
     assert v.uses_unlabeled == (name != "b1")
 
-    trainer = make_trainer(v)
+    trainer = make_trainer(v, push_down_states=push_down_states)
     assert trainer.counts == counts
     assert sum(trainer.counts.values()) == trainer.cfg.sac.batch_size
 
@@ -109,7 +112,7 @@ def test_variant_routing(name):
     assert set(srcs) == push_down
     for src in push_down:  # every push-down state of the batch, 3R times each
         assert srcs.count(src) == counts[src] * 3 * R
-    want = torch.cat([batch.obs[slices[s]] for s in v.push_down]).repeat(3 * R, 1)
+    want = torch.cat([batch.obs[slices[s]] for s in slices if s in push_down]).repeat(3 * R, 1)
     got_rows, got_n = torch.unique(seen[0], dim=0, return_counts=True)
     want_rows, want_n = torch.unique(want, dim=0, return_counts=True)
     assert torch.equal(got_rows, want_rows) and torch.equal(got_n, want_n)  # the same multiset of states

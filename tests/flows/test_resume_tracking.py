@@ -19,19 +19,18 @@ def test_killed_grid_resumes_without_duplicate_metrics(tmp_path):
     cmd = [sys.executable, "-m", "flows.cli", "run", "--env", "hopper", "--variant", "b1", "--seed", "0",
            "--name", "resume", "--quiet", "--set", "combo.epochs=8", "--set", "combo.steps_per_epoch=60"]
     # Its own session: the kill takes the whole process group, the embedded Prefect server included.
-    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    # The stage holds after epoch 4 (checkpointed every epoch, logged every epoch): the kill lands
+    # mid-stage however fast the CPU is.
+    proc = subprocess.Popen(cmd, env={**env, "COMBOU_HOLD_AFTER_EPOCH": "4"}, cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, start_new_session=True)
     scratch = home / "scratch" / "train_combo"
     deadline = time.time() + 600
-    ckpt = None
-    while time.time() < deadline and proc.poll() is None:
-        found = list(scratch.glob("*/checkpoint.pt")) if scratch.exists() else []
-        if found:
-            ckpt = found[0]
-            time.sleep(3)  # let a few epochs land in MLflow too
-            break
-        time.sleep(0.2)
-    assert ckpt is not None and proc.poll() is None, proc.communicate()[0].decode()[-3000:]
+    held = []
+    while time.time() < deadline and proc.poll() is None and not held:
+        held = list(scratch.glob("*/held")) if scratch.exists() else []
+        time.sleep(0.1)
+    assert held and proc.poll() is None, proc.communicate()[0].decode()[-3000:]
+    assert (held[0].parent / "checkpoint.pt").exists()
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(30)
     assert not list((home / "artifacts").glob("train_combo/[!.]*"))  # no partial entry
