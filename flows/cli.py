@@ -37,6 +37,12 @@ def _envs(names: list[str]) -> list[str]:
     return [resolve_env_id(n) for n in names]
 
 
+def _short(name: str) -> str:
+    from combou_core.envs import resolve_env_id, short_name
+
+    return short_name(resolve_env_id(name))
+
+
 def _seeds(seeds: list[int]) -> list[int]:
     if any(s < 0 for s in seeds):
         raise CombouError(f"seeds must be >= 0, got {seeds}")
@@ -123,9 +129,13 @@ def cmd_stage(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import write_report
+    from .report import CollapseRule, write_report
 
-    md, pngs = write_report(args.name, args.out)
+    collapse = None
+    if args.drop_after_collapse:
+        collapse = CollapseRule(tuple(_short(e) for e in args.collapse_envs), args.collapse_fraction,
+                                args.collapse_min_best)
+    md, pngs = write_report(args.name, args.out, collapse=collapse)
     print(md)
     for p in pngs:
         print(p)
@@ -174,6 +184,13 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="Table 1 and training curves from MLflow")
     rep.add_argument("--name", default="combou", help="grid name (MLflow experiment)")
     rep.add_argument("--out", default=None, help="directory (default COMBOU_HOME/reports/NAME)")
+    rep.add_argument("--drop-after-collapse", action="store_true",
+                     help="the paper's Hopper rule: drop evaluations after a sudden collapse (flows/report.py; off by default)")
+    rep.add_argument("--collapse-envs", nargs="+", default=["hopper"], help="envs the rule applies to")
+    rep.add_argument("--collapse-fraction", type=float, default=0.5,
+                     help="collapse = smoothed score below this share of the run's running best")
+    rep.add_argument("--collapse-min-best", type=float, default=20.0,
+                     help="only once the running best is at least this (normalized score)")
     rep.set_defaults(func=cmd_report)
 
     ui = sub.add_parser("ui", help="the MLflow UI on the project's tracking store")

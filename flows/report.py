@@ -1,14 +1,31 @@
 """`combou report`: the paper's Table 1 and Figures 3-4 from MLflow.
 
-Reads the latest grid (parent run) of an experiment and its child runs: a Markdown table of
-final/normalized_score (mean ± std over seeds, env × variant) with the paper's numbers beside ours,
-and one PNG per env of eval/normalized_score against epoch per variant (smoothed, shaded ± std over
-seeds). Both are written to COMBOU_HOME/reports/<name>/ and logged to the parent run.
+Reads an experiment's newest finished child run per (env, variant, seed) and writes, to
+COMBOU_HOME/reports/<name>/ (or `--out`), all logged to the grid's parent run:
+
+- `table1.md`: per env and variant, the final score (mean of the last `run.final_window` evaluations),
+  the best evaluation, both as mean ± std over seeds, the interquartile mean of the final scores with
+  a 95% stratified-bootstrap interval (rliable), and the paper's Table 1 beside them;
+- `runs.csv`: one row per run (final, best, returns, COMBO wall time, artifact keys, MLflow run id);
+- `curves_<env>.png`: eval/normalized_score against epoch per variant (smoothed, ± std over seeds);
+- `q_<env>.png`: q/push_up per variant against ref/data_return (the labeled data's discounted
+  Monte-Carlo return), the check that the critic is neither running away nor collapsing.
+`report.md` is kept as a copy of `table1.md` with the figures linked, for older links.
+
+The collapse rule (`collapse=CollapseRule(...)`, off by default) is the paper's treatment of Hopper:
+"we ignore the data points after the sudden decrease". Written out, for the envs it names: smooth a
+run's evaluation curve (the figures' EMA), track its running best; the curve has collapsed at the
+first evaluation whose smoothed score is below `fraction` × the running best, once that best is at
+least `min_best`. That evaluation and every later one are dropped before the final and best scores
+are taken. The table says where it was applied and how many evaluations it dropped.
 """
 
 from __future__ import annotations
 
+import csv
+import warnings
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
@@ -29,20 +46,99 @@ PAPER = {
     ("walker2d", "v3"): (106.1, 5.4), ("hopper", "v3"): (95.2, 8.4),
 }
 
+RUNS_CSV_FIELDS = ("env", "variant", "seed", "final", "best", "final_return", "best_return", "evaluations",
+                   "dropped_after_collapse", "final_window", "combo_seconds", "q_push_up_last",
+                   "ref_data_return", "mlflow_run_id", "artifact_train_combo", "artifact_train_dynamics",
+                   "artifact_train_reward")
 
-def _fmt(vals: list[float]) -> str:
-    if not vals:
-        return "—"
-    return f"{np.mean(vals):.1f} ± {np.std(vals):.1f} (n={len(vals)})"
+
+@dataclass(frozen=True)
+class CollapseRule:
+    """The paper's Hopper rule, explicit (see the module docstring). Never applied by default."""
+
+    envs: tuple[str, ...] = ("hopper",)
+    fraction: float = 0.5
+    min_best: float = 20.0
+
+    def __post_init__(self):
+        if not 0 < self.fraction < 1:
+            raise CombouError(f"collapse fraction must be in (0, 1), got {self.fraction}")
+
+    def cut(self, scores: np.ndarray) -> int:
+        """How many leading evaluations to keep (len(scores) when the curve never collapses)."""
+        best = -np.inf
+        for i, s in enumerate(smooth(scores)):
+            best = max(best, s)
+            if best >= self.min_best and s < self.fraction * best:
+                return i
+        return len(scores)
+
+    def describe(self) -> str:
+        return (f"collapse rule applied on {', '.join(self.envs)}: evaluations from the first one whose smoothed "
+                f"score fell below {self.fraction:g} x the run's running best (once that best was >= "
+                f"{self.min_best:g}) are dropped")
+
+
+@dataclass
+class RunRecord:
+    env: str
+    variant: str
+    seed: int
+    run_id: str
+    epochs: np.ndarray
+    scores: np.ndarray
+    returns: np.ndarray
+    final_window: int
+    keep: int = -1
+    """Evaluations kept (all unless the collapse rule cut the curve)."""
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.keep < 0:
+            self.keep = len(self.scores)
+
+    @property
+    def final(self) -> float:
+        kept = self.scores[: self.keep]
+        return float(np.mean(kept[-self.final_window:])) if len(kept) else float("nan")
+
+    @property
+    def best(self) -> float:
+        kept = self.scores[: self.keep]
+        return float(np.max(kept)) if len(kept) else float("nan")
+
+    def row(self) -> dict:
+        kept_r = self.returns[: self.keep]
+        return {"env": self.env, "variant": self.variant, "seed": self.seed, "final": round(self.final, 3),
+                "best": round(self.best, 3),
+                "final_return": round(float(np.mean(kept_r[-self.final_window:])), 2) if len(kept_r) else "",
+                "best_return": round(float(np.max(kept_r)), 2) if len(kept_r) else "",
+                "evaluations": len(self.scores), "dropped_after_collapse": len(self.scores) - self.keep,
+                "final_window": self.final_window, "mlflow_run_id": self.run_id, **self.extra}
 
 
 def smooth(y: np.ndarray, weight: float = 0.6) -> np.ndarray:
     """TensorBoard-style exponential moving average (the paper's curves are smoothed this way)."""
-    out, last = np.empty_like(y, dtype=float), None
+    out, last = np.empty(len(y), dtype=float), None
     for i, v in enumerate(y):
         last = v if last is None else weight * last + (1 - weight) * v
         out[i] = last
     return out
+
+
+def iqm_interval(finals: dict[str, list[float]], reps: int = 2000, seed: int = 0) -> dict[str, tuple[float, float, float]]:
+    """Interquartile mean of each method's run scores and its 95% stratified-bootstrap interval (rliable)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    scores = {k: np.asarray(v, dtype=float)[:, None] for k, v in finals.items() if v}  # runs x 1 task
+    if not scores:
+        return {}
+    with warnings.catch_warnings():  # arch's notice about rliable's use of `random_state`
+        warnings.simplefilter("ignore", FutureWarning)
+        point, ci = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
+                                               random_state=np.random.RandomState(seed))
+    return {k: (float(point[k][0]), float(ci[k][0, 0]), float(ci[k][1, 0])) for k in scores}
 
 
 def collect(name: str, parent_run_id: Optional[str] = None):
@@ -69,70 +165,140 @@ def collect(name: str, parent_run_id: Optional[str] = None):
     return tr, parent_run_id, list(latest.values())
 
 
-def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run_id: Optional[str] = None):
+def _history(tr: Tracker, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+    hist = sorted(tr.client.get_metric_history(run_id, key), key=lambda m: m.step)
+    return np.array([m.step for m in hist]), np.array([m.value for m in hist], dtype=float)
+
+
+def records(tr: Tracker, children, collapse: Optional[CollapseRule] = None) -> list[RunRecord]:
+    out = []
+    for r in children:
+        env, variant, seed = r.data.tags.get("env"), r.data.tags.get("variant"), r.data.tags.get("seed")
+        if not env or not variant:
+            continue
+        epochs, scores = _history(tr, r.info.run_id, "eval/normalized_score")
+        _, returns = _history(tr, r.info.run_id, "eval/return")
+        _, epoch_s = _history(tr, r.info.run_id, "time/epoch_s")
+        _, eval_s = _history(tr, r.info.run_id, "time/eval_s")
+        _, push_up = _history(tr, r.info.run_id, "q/push_up")
+        _, ref = _history(tr, r.info.run_id, "ref/data_return")
+        window = int(float(r.data.params.get("run.final_window", 10)))
+        extra = {"combo_seconds": round(float(epoch_s.sum() + eval_s.sum()), 1),
+                 "q_push_up_last": round(float(push_up[-1]), 2) if len(push_up) else "",
+                 "ref_data_return": round(float(ref[-1]), 2) if len(ref) else "",
+                 **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "")
+                    for s in ("train_combo", "train_dynamics", "train_reward")}}
+        rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, extra=extra)
+        if collapse is not None and env in collapse.envs:
+            rec.keep = collapse.cut(scores)
+        out.append(rec)
+    return sorted(out, key=lambda x: (x.env, list(VARIANTS).index(x.variant) if x.variant in VARIANTS else 99, x.seed))
+
+
+def _mean_std(vals: list[float]) -> str:
+    return f"{np.mean(vals):.1f} ± {np.std(vals):.1f}" if vals else "—"
+
+
+def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Optional[CollapseRule]) -> str:
+    envs = sorted({r.env for r in recs})
+    windows = sorted({r.final_window for r in recs})
+    lines = [f"# COMBOU report: {name}", "",
+             f"Experiment `{name}`, newest finished run per (env, variant, seed); logged to grid run `{parent}`. "
+             f"**final** = mean normalized score of a run's last {'/'.join(map(str, windows))} evaluations, "
+             "**best** = its best single evaluation; mean ± std over seeds (population std), "
+             "**IQM** = interquartile mean of the final scores with its 95% stratified-bootstrap interval "
+             "(rliable, 2000 resamples). paper = the paper's Table 1 (final, mean ± std). Every run is in "
+             "`runs.csv`.", "",
+             f"**{collapse.describe()}.**" if collapse else "No evaluations were dropped (the collapse rule is off).", ""]
+    for e in envs:
+        by_v: dict[str, list[RunRecord]] = defaultdict(list)
+        for r in recs:
+            if r.env == e:
+                by_v[r.variant].append(r)
+        iqm = iqm_interval({v: [r.final for r in rs] for v, rs in by_v.items()})
+        lines += [f"## {e}", "",
+                  "| method | seeds | final | final IQM [95% CI] | best | paper | final per seed |",
+                  "|---|---|---|---|---|---|---|"]
+        for v in sorted(by_v, key=lambda v: list(VARIANTS).index(v) if v in VARIANTS else 99):
+            rs = by_v[v]
+            p = PAPER.get((e, v))
+            i = iqm.get(v)
+            desc = VARIANTS[v].description if v in VARIANTS else ""
+            per_seed = ", ".join(f"s{r.seed}: {r.final:.1f}" + (f" (cut at eval {r.keep + 1})" if r.keep < len(r.scores) else "")
+                                 for r in rs)
+            lines.append(f"| {v.upper()} {desc} | {len(rs)} | {_mean_std([r.final for r in rs])} | "
+                         f"{f'{i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}]' if i else '—'} | {_mean_std([r.best for r in rs])} | "
+                         f"{f'{p[0]:.1f} ± {p[1]:.1f}' if p else '—'} | {per_seed} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _plot(recs: list[RunRecord], env: str, key: str, path: Path, tr: Tracker) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ref = None
+    for v in VARIANTS:
+        rs = [r for r in recs if r.env == env and r.variant == v]
+        if not rs:
+            continue
+        if key == "eval/normalized_score":
+            series = [(r.epochs[: r.keep], smooth(r.scores[: r.keep])) for r in rs]
+        else:
+            series = [_history(tr, r.run_id, key) for r in rs]
+            ref = ref if ref is not None else next((r.extra["ref_data_return"] for r in rs if r.extra["ref_data_return"] != ""), None)
+        series = [(x, y) for x, y in series if len(x)]
+        if not series:
+            continue
+        n = min(len(x) for x, _ in series)
+        steps = series[0][0][:n]
+        ys = np.stack([y[:n] for _, y in series])
+        mean, std = ys.mean(0), ys.std(0)
+        ax.plot(steps, mean, label=f"{v.upper()} {VARIANTS[v].description} (n={len(series)})")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    if key == "eval/normalized_score":
+        ax.set_ylabel("normalized score")
+        ax.set_title(f"{env}: evaluation during training (smoothed, ± std over seeds)")
+    else:
+        if ref is not None:
+            ax.axhline(float(ref), color="k", ls="--", lw=1, label="ref/data_return (L's discounted MC return)")
+        ax.set_ylabel(key)
+        ax.set_title(f"{env}: Q at the push-up pairs (± std over seeds)")
+    ax.set_xlabel("epoch")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run_id: Optional[str] = None,
+                 collapse: Optional[CollapseRule] = None):
     tr, parent, children = collect(name, parent_run_id)
+    recs = records(tr, children, collapse)
+    recs = [r for r in recs if len(r.scores)]
+    if not recs:
+        raise CombouError(f"grid {parent} in {name!r} has no finished runs with evaluations to report")
     out = Path(out_dir) if out_dir else combou_home() / "reports" / name
     out.mkdir(parents=True, exist_ok=True)
-    finals: dict[tuple[str, str], list[float]] = defaultdict(list)
-    curves: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
-    for r in children:
-        env, variant = r.data.tags.get("env"), r.data.tags.get("variant")
-        if not env or not variant:
-            continue
-        if "final/normalized_score" in r.data.metrics:
-            finals[(env, variant)].append(r.data.metrics["final/normalized_score"])
-        hist = tr.client.get_metric_history(r.info.run_id, "eval/normalized_score")
-        if hist:
-            hist = sorted(hist, key=lambda m: m.step)
-            curves[(env, variant)].append((np.array([m.step for m in hist]), np.array([m.value for m in hist])))
-    envs = sorted({e for e, _ in finals} | {e for e, _ in curves})
-    if not envs:
-        raise CombouError(f"grid {parent} in {name!r} has no finished runs to report")
-    variants = [v for v in VARIANTS if any((e, v) in finals for e in envs)]
-    lines = [f"# COMBOU report: {name}", "",
-             f"final/normalized_score (mean ± std over seeds), experiment `{name}`, newest finished run per "
-             f"(env, variant, seed); logged to grid run `{parent}`; "
-             "paper = the paper's Table 1.", "",
-             "| method | " + " | ".join(f"{e} (ours) | {e} (paper)" for e in envs) + " |",
-             "|---|" + "---|---|" * len(envs)]
-    for v in variants:
-        cells = []
-        for e in envs:
-            p = PAPER.get((e, v))
-            cells += [_fmt(finals.get((e, v), [])), f"{p[0]:.1f} ± {p[1]:.1f}" if p else "—"]
-        lines.append(f"| {v.upper()} {VARIANTS[v].description} | " + " | ".join(cells) + " |")
-    md_path = out / "report.md"
+    md = table_markdown(name, parent, recs, collapse)
+    (out / "table1.md").write_text(md + "\n")
+    with open(out / "runs.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=RUNS_CSV_FIELDS)
+        w.writeheader()
+        for r in recs:
+            w.writerow(r.row())
     pngs = []
-    for e in envs:
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for v in VARIANTS:
-            runs = curves.get((e, v))
-            if not runs:
-                continue
-            n = min(len(x) for x, _ in runs)
-            steps = runs[0][0][:n]
-            ys = np.stack([smooth(y[:n]) for _, y in runs])
-            mean, std = ys.mean(0), ys.std(0)
-            ax.plot(steps, mean, label=f"{v.upper()} {VARIANTS[v].description}")
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
-        ax.set_xlabel("epoch")
-        ax.set_ylabel("normalized score")
-        ax.set_title(f"{e}: evaluation during training (smoothed, ± std over seeds)")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        png = out / f"curves_{e}.png"
-        fig.savefig(png, dpi=110)
-        plt.close(fig)
-        pngs.append(png)
-        lines += ["", f"![{e}]({png.name})"]
-    md_path.write_text("\n".join(lines) + "\n")
-    tr.log_artifact(parent, md_path, "report")
-    for p in pngs:
+    for e in sorted({r.env for r in recs}):
+        for key, stem in (("eval/normalized_score", "curves"), ("q/push_up", "q")):
+            png = out / f"{stem}_{e}.png"
+            _plot(recs, e, key, png, tr)
+            pngs.append(png)
+    full = md + "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in pngs) + "\n"
+    (out / "report.md").write_text(full)
+    for p in [out / "table1.md", out / "runs.csv", out / "report.md", *pngs]:
         tr.log_artifact(parent, p, "report")
-    return "\n".join(lines), pngs
+    return full, pngs

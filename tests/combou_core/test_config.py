@@ -24,6 +24,7 @@ ALL = (SACConfig, EnsembleConfig, RolloutConfig, ComboConfig, OnlineSACConfig)
     (ComboConfig, dict(epochs=0), "ComboConfig.epochs"),
     (ComboConfig, dict(eval_episodes=-1), "ComboConfig.eval_episodes"),
     (ComboConfig, dict(max_abs_q=-5.0), "ComboConfig.max_abs_q"),
+    (ComboConfig, dict(push_down_states="model"), "ComboConfig.push_down_states"),
     (EnsembleConfig, dict(elites=8, ensemble_size=7), "EnsembleConfig.elites"),
     (EnsembleConfig, dict(ensemble_size=0), "EnsembleConfig.ensemble_size"),
     (EnsembleConfig, dict(hidden=(64, 64)), "EnsembleConfig.weight_decay"),  # 5 decays for 3 layers

@@ -51,3 +51,21 @@ def test_each_env_counts_its_first_episode_only_and_scores_are_normalized():
     assert out["eval/normalized_score"] == pytest.approx(out["eval/return"] / 10)
     again = evaluate(policy, PENDULUM, episodes=2, seed=0, refs=(0.0, 1000.0))
     assert again == out  # seeded resets: the same numbers twice
+
+
+def test_discounted_returns_by_episode_with_the_tail_of_a_cut_estimated():
+    import numpy as np
+
+    from combou_core.evaluation import discounted_returns
+
+    g = 0.5
+    # Episode 1 ends at a terminal (rows 0-2), episode 2 at a timeout (rows 3-4), episode 3 at the last row.
+    rew = np.array([1.0, 2.0, 4.0, 2.0, 2.0, 3.0])
+    term = np.array([0, 0, 1, 0, 0, 0], bool)
+    tout = np.array([0, 0, 0, 0, 1, 0], bool)
+    out = discounted_returns(rew, term, tout, g)
+    assert out[:3] == pytest.approx([1 + g * 2 + g * g * 4, 2 + g * 4, 4.0])  # nothing after a terminal
+    # After a cut the episode goes on at its mean reward: 2 + 0.5·2 + 0.25·(2 / (1 − 0.5)).
+    assert out[3:5] == pytest.approx([2 + g * 2 + g * g * 4, 2 + g * 4])
+    assert out[5] == pytest.approx(3 + g * 6)
+    assert discounted_returns(np.array([]), np.array([], bool), np.array([], bool), g).shape == (0,)

@@ -6,6 +6,7 @@ import time
 
 import pytest
 
+from combou_core.errors import CombouError
 from flows.cli import main
 from flows.flows import grid
 from flows.tracking import Tracker
@@ -93,12 +94,57 @@ def test_stage_force_reruns_only_that_stage_then_downstream(first_grid, home, ca
     assert sum(dyn_after[k] != dyn_before[k] for k in dyn_before) == 1  # only P[L+U]; b1's P[L] untouched
 
 
-def test_report_writes_table_and_png(first_grid, home):
-    from flows.report import write_report
+def test_report_writes_table_runs_csv_and_pngs(first_grid, home, tmp_path):
+    import csv
 
-    md, pngs = write_report("t-grid")
-    assert "| B1 COMBO on L only |" in md and "39.9 ± 16.7" in md
-    assert pngs and pngs[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import numpy as np
+
+    from flows.report import CollapseRule, write_report
+
+    md, pngs = write_report("t-grid", out_dir=str(tmp_path / "r"))
+    assert "| B1 COMBO on L only | 1 |" in md and "39.9 ± 16.7" in md and "final IQM [95% CI]" in md
+    assert "No evaluations were dropped" in md
+    assert {p.name for p in pngs} == {"curves_hopper.png", "q_hopper.png"}
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+    assert (tmp_path / "r" / "table1.md").read_text().startswith("# COMBOU report: t-grid")
+    rows = list(csv.DictReader(open(tmp_path / "r" / "runs.csv")))
+    assert sorted(r["variant"] for r in rows) == VARIANTS
     tr, runs = _runs("t-grid")
+    children = {r.info.run_id: r for r in runs if r.data.tags.get("combou.role") == "run"}
+    for row in rows:  # the report's final and best are the evaluate stage's, recomputed from the history
+        m = children[row["mlflow_run_id"]].data.metrics
+        assert float(row["final"]) == pytest.approx(m["final/normalized_score"], abs=1e-3)
+        assert float(row["best"]) == pytest.approx(m["best/normalized_score"], abs=1e-3)
+        assert row["artifact_train_combo"] and float(row["combo_seconds"]) > 0
+        assert float(row["ref_data_return"]) > 0  # L is expert data: its discounted return is positive
     parent = max((r for r in runs if r.data.tags.get("combou.role") == "grid"), key=lambda r: r.info.start_time)
-    assert {a.path for a in tr.client.list_artifacts(parent.info.run_id, "report")} >= {"report/report.md"}
+    assert {a.path for a in tr.client.list_artifacts(parent.info.run_id, "report")} >= {"report/table1.md",
+                                                                                       "report/runs.csv"}
+
+    # The collapse rule, when asked for: each run keeps exactly the evaluations the rule keeps.
+    rule = CollapseRule(("hopper",), fraction=0.999, min_best=-1e9)
+    md, _ = write_report("t-grid", out_dir=str(tmp_path / "c"), collapse=rule)
+    assert "collapse rule applied on hopper" in md
+    for row in csv.DictReader(open(tmp_path / "c" / "runs.csv")):
+        hist = sorted(tr.client.get_metric_history(row["mlflow_run_id"], "eval/normalized_score"), key=lambda h: h.step)
+        scores = np.array([h.value for h in hist])
+        keep = rule.cut(scores)
+        assert int(row["dropped_after_collapse"]) == len(scores) - keep
+        if keep:
+            assert float(row["final"]) == pytest.approx(scores[:keep][-int(row["final_window"]):].mean(), abs=1e-3)
+
+
+def test_collapse_rule_cuts_at_the_first_sudden_drop():
+    import numpy as np
+
+    from flows.report import CollapseRule, RunRecord
+
+    scores = np.array([5, 30, 60, 80, 82, 81, 10, 5, 70, 90], dtype=float)
+    rule = CollapseRule(fraction=0.5, min_best=20)
+    keep = rule.cut(scores)
+    assert keep == 7  # smoothed: best 70.7 at index 5, 46.4 at 6 (kept: the EMA lags), 29.9 < 0.5 x 70.7 at 7
+    rec = RunRecord("hopper", "b1", 0, "r", np.arange(10), scores, scores * 30, final_window=3, keep=keep)
+    assert rec.final == pytest.approx(np.mean([82, 81, 10])) and rec.best == 82
+    assert CollapseRule(min_best=1000).cut(scores) == 10  # a best below min_best never counts as a collapse
+    with pytest.raises(CombouError, match="collapse fraction"):
+        CollapseRule(fraction=1.5)
