@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import sys
@@ -15,6 +16,7 @@ configure_environment()
 from combou_core.errors import CombouError  # noqa: E402
 from combou_core.variants import VARIANTS  # noqa: E402
 
+from . import lifecycle  # noqa: E402
 from .servers import ServerError  # noqa: E402
 
 STAGE_NAMES = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "evaluate")
@@ -208,8 +210,11 @@ def main(argv: Optional[list[str]] = None) -> int:
         logging.getLogger(noisy).setLevel(logging.WARNING)
     parser = build_parser()
     args = parser.parse_args(argv)
+    # grid/run/stage: SIGINT and SIGTERM end the launch and every process it started (flows/lifecycle.py)
+    stops = lifecycle.stop_on_signals() if args.command in lifecycle.COMMANDS else contextlib.nullcontext()
     try:
-        return int(args.func(args) or 0)
+        with stops:
+            return int(args.func(args) or 0)
     except CombouError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -31,6 +31,7 @@ from pipeline.config import PipelineConfig, flatten  # noqa: E402
 from pipeline.stages import StageCall, StageContext, plan_run, run_stage  # noqa: E402
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 
+from . import lifecycle  # noqa: E402
 from .locks import ProcessSafeLockManager  # noqa: E402
 from .servers import flow_api_server  # noqa: E402
 from .tracking import EpochLogger, Tracker, tracking_uri  # noqa: E402
@@ -60,6 +61,7 @@ def _stage_cache_key(task_ctx, params: dict) -> Optional[str]:
 @task(persist_result=True, result_serializer="json", cache_expiration=None)
 def stage_task(call: StageCall, settings: dict) -> dict:
     """Run one stage in whatever worker the task runner chose (thread, process, Dask or Ray worker)."""
+    lifecycle.stage_setup()
     tracker_logger = None
     if settings.get("run_id"):
         tracker_logger = EpochLogger(settings["tracking_uri"], settings["experiment"], settings["run_id"])
@@ -158,6 +160,7 @@ def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: b
 
 @flow(name="combou-grid", log_prints=True, persist_result=False)
 def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], progress: bool = True) -> GridOutcome:
+    lifecycle.arm()  # SIGINT/SIGTERM stop the launch, not Prefect's handler (which waits for the stages)
     t0 = time.time()
     logger = log  # plain logging: one line per stage, whatever Prefect's own log level
     cfg = PipelineConfig.from_dict(cfg_dict)
@@ -260,6 +263,7 @@ def _finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: 
 @flow(name="combou-stage", log_prints=True, persist_result=False)
 def stage_flow(calls: list, force_keys: list[str], progress: bool = True) -> list[dict]:
     """Run the given stage calls (their inputs come from cache), forcing `force_keys`."""
+    lifecycle.arm()
     logger = log  # plain logging: one line per stage, whatever Prefect's own log level
     home = str(combou_home())
     base = {"home": home, "device": "cpu", "threads": 1, "progress": progress, "run_id": None}

@@ -3,7 +3,8 @@
     local    ThreadPoolTaskRunner(max_workers=workers): stages in threads of the flow's process.
              workers=1 (the default) runs one stage at a time. With workers > 1 the stages share
              torch's global RNG, so concurrent stages are not bit-reproducible; use process/dask.
-    process  ProcessPoolTaskRunner(max_workers=workers): spawned worker processes on this machine.
+    process  ProcessPoolTaskRunner(max_workers=workers): spawned worker processes on this machine,
+             which exit when the launching process is gone (`flows.lifecycle.worker_init`).
     dask     prefect_dask.DaskTaskRunner: a temporary LocalCluster of `workers` single-threaded worker
              processes, or the scheduler at `address` (tcp://host:8786) with its own workers.
     ray      prefect_ray.RayTaskRunner: a temporary local Ray instance, or the cluster at `address`
@@ -77,7 +78,11 @@ def make_task_runner(kind: str, workers: int = 1, address: Optional[str] = None,
     if kind == "process":
         from prefect.task_runners import ProcessPoolTaskRunner
 
-        return ProcessPoolTaskRunner(max_workers=workers)
+        from .lifecycle import worker_init
+
+        # Each worker ignores SIGINT (the launcher stops it) and exits once the launcher is gone, even
+        # killed by SIGKILL (flows/lifecycle.py).
+        return ProcessPoolTaskRunner(max_workers=workers, initializer=worker_init, initargs=(os.getpid(),))
     if kind == "dask":
         cls = dask_runner_class()
         logging.getLogger("distributed").setLevel(logging.WARNING)  # the cluster's start/stop chatter

@@ -44,11 +44,46 @@ def mlflow_server_command(host: str = LOOPBACK, port: int = 5000, backend_uri: s
     return cmd
 
 
+class _Stop(Exception):
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
 def mlflow_ui(host: str = LOOPBACK, port: int = 5000) -> int:
+    """`combou ui`: the MLflow server in the foreground, its output on this terminal. It runs in a
+    session of its own (a `ManagedProcess`, SIGTERMed if this process dies even by SIGKILL), so SIGINT
+    (Ctrl-C) or SIGTERM to this process ends it and every process under it (its uvicorn or gunicorn
+    workers), and the port is free again; the exit code is then 130 or 143."""
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     cmd = mlflow_server_command(host, port)
-    print(f"MLflow UI on http://{host}:{port} (store {tracking_uri()}); Ctrl-C stops it", flush=True)
-    return subprocess.call(cmd, env=env)
+
+    def stop(signum, frame):
+        raise _Stop(signum)
+
+    before = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    srv = None
+    try:
+        print(f"MLflow UI on http://{host}:{port} (store {tracking_uri()}); Ctrl-C stops it", flush=True)
+        srv = ManagedProcess("mlflow-ui", cmd, env, None, f"http://{host}:{port}", die_with_parent=True)
+        return srv.wait(timeout=float("inf"), interval=5.0)  # noting its workers every 5 s
+    except _Stop as e:
+        if srv is not None:
+            def at_once(signum, frame):  # a second signal while it stops
+                srv._signal(signal.SIGKILL)
+                os._exit(128 + e.signum)
+
+            for s in before:
+                signal.signal(s, at_once)
+            srv.stop(timeout=10)
+            srv = None
+        print(f"error: {signal.Signals(e.signum).name} received: the MLflow UI stopped", file=sys.stderr, flush=True)
+        return 128 + e.signum
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+        if srv is not None:  # an exception of our own, or the server exited
+            srv.stop(timeout=10)
 
 
 # --- background servers ----------------------------------------------------------------------------
@@ -73,13 +108,16 @@ class ManagedProcess:
     """One subprocess in its own session (and process group), its output in `log`; it remembers every
     process seen under it, so `stop` and `living` also cover children that outlive their parent."""
 
-    def __init__(self, name: str, cmd: list[str], env: dict[str, str], log: Path, url: str,
+    def __init__(self, name: str, cmd: list[str], env: dict[str, str], log: Optional[Path], url: str,
                  health: Optional[Callable[[], bool]] = None, cwd: Optional[Path] = None,
                  die_with_parent: bool = False):
-        self.name, self.cmd, self.url, self.log = name, cmd, url, Path(log)
-        self.log.parent.mkdir(parents=True, exist_ok=True)
+        """`log` None: its output goes where ours does (`combou ui` in the foreground)."""
+        self.name, self.cmd, self.url, self.log = name, cmd, url, Path(log) if log else None
+        self._log_file = None
+        if self.log is not None:
+            self.log.parent.mkdir(parents=True, exist_ok=True)
+            self._log_file = open(self.log, "ab")
         self._health = health
-        self._log_file = open(self.log, "ab")
         self.proc = subprocess.Popen(cmd, env=env, cwd=str(cwd) if cwd else None, stdin=subprocess.DEVNULL,
                                      stdout=self._log_file, stderr=subprocess.STDOUT, start_new_session=True,
                                      preexec_fn=_term_when_parent_dies if die_with_parent else None)
@@ -147,7 +185,7 @@ class ManagedProcess:
 
     def log_tail(self, n: int = 4000) -> str:
         try:
-            return self.log.read_bytes()[-n:].decode(errors="replace")
+            return self.log.read_bytes()[-n:].decode(errors="replace") if self.log else ""
         except OSError:
             return ""
 
@@ -188,7 +226,8 @@ class ManagedProcess:
             psutil.wait_procs(self._handles(), timeout=10)
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.proc.wait(timeout=5)  # reap our direct child
-        self._log_file.close()
+        if self._log_file is not None:
+            self._log_file.close()
 
     def living(self) -> set[int]:
         """The processes seen under it, or still in its session, that run now (zombies count as gone)."""
@@ -442,7 +481,11 @@ class FlowAPIServer:
     @contextlib.contextmanager
     def ready(self):
         """Wait (bounded by PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS) until it answers, then run
-        the block with Prefect's API URL set to it (in the environment too, for spawned workers)."""
+        the block with Prefect's API URL set to it: in this thread's settings, in the environment (for
+        spawned workers) and in Prefect's process-global settings, which threads without a settings
+        context of their own read (the process pool's message forwarder: without it, it started a
+        temporary API server of Prefect's own, a process no signal of ours knew about)."""
+        from prefect.context import refresh_global_settings_context
         from prefect.settings import PREFECT_API_URL, temporary_settings
 
         self.wait_healthy(float(os.environ.get("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "300")))
@@ -451,6 +494,7 @@ class FlowAPIServer:
             self.database = "existing"
         before = os.environ.get("PREFECT_API_URL")
         os.environ["PREFECT_API_URL"] = self.url
+        refresh_global_settings_context()
         try:
             with temporary_settings({PREFECT_API_URL: self.url}):
                 try:
@@ -462,6 +506,7 @@ class FlowAPIServer:
                 os.environ.pop("PREFECT_API_URL", None)
             else:
                 os.environ["PREFECT_API_URL"] = before
+            refresh_global_settings_context()
 
     def stop(self, timeout: float = 10.0) -> None:
         """SIGTERM to it and its group, SIGKILL after `timeout` (`ManagedProcess.stop`); idempotent."""

@@ -1,6 +1,7 @@
 """MLflow tracking through an explicit `MlflowClient` (no fluent global state, so it is safe in
 threads and worker processes). One parent run per grid launch, one child run per (env, variant, seed)
-linked by an explicit parent run id.
+linked by an explicit parent run id. The runs a launch creates or continues are known to
+`flows.lifecycle` until they terminate: a launch stopped by SIGINT or SIGTERM marks them KILLED.
 
 Logging is idempotent: `log_history` logs only epochs after the last one the run already holds, so a
 resumed stage, a cached stage and a live stage all end with each epoch logged exactly once.
@@ -18,6 +19,8 @@ from typing import Any, Iterable, Optional
 
 from combou_core.errors import CombouError
 from pipeline.store import combou_home
+
+from . import lifecycle
 
 MAX_PARAM_LEN = 500
 
@@ -70,6 +73,7 @@ class Tracker:
     # --- runs ------------------------------------------------------------------------------------
     def start_parent(self, name: str, params: dict[str, Any], tags: dict[str, str]) -> str:
         run = self.client.create_run(self.experiment_id, run_name=name, tags={**tags, "combou.role": "grid"})
+        lifecycle.track_run(run.info.run_id, self.uri)
         self.log_params(run.info.run_id, params)
         return run.info.run_id
 
@@ -83,14 +87,17 @@ class Tracker:
             if r.info.status in ("RUNNING", "FAILED", "KILLED"):
                 self.client.set_tag(r.info.run_id, "mlflow.parentRunId", parent_id)
                 self.client.update_run(r.info.run_id, status="RUNNING")
+                lifecycle.track_run(r.info.run_id, self.uri)
                 return r.info.run_id
         run = self.client.create_run(self.experiment_id, run_name=run_name, tags={
             **tags, "mlflow.parentRunId": parent_id, "combou.identity": identity, "combou.role": "run"})
+        lifecycle.track_run(run.info.run_id, self.uri)
         self.log_params(run.info.run_id, params)
         return run.info.run_id
 
     def finish(self, run_id: str, status: str = "FINISHED") -> None:
         self.client.set_terminated(run_id, status=status)
+        lifecycle.untrack_run(run_id)
 
     # --- data ------------------------------------------------------------------------------------
     def log_params(self, run_id: str, params: dict[str, Any]) -> None:
