@@ -232,9 +232,15 @@ def _finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: 
     if failed:
         first = failed[0]
         err = f"{first.stage} {first.label}: {_state_error(futures[first.key].state)}"
-        tracker.client.set_tag(run_id, "combou.error", err[:5000])
+        tracker.set_tag(run_id, "combou.error", err[:5000])
         tracker.finish(run_id, "FAILED")
         return RunOutcome(env, variant, seed, run_id, "FAILED", error=err)
+    with tracker.exclusive():  # a concurrent launch of the same grid finishes this run too
+        return _log_finished_run(tracker, run_id, calls, run)
+
+
+def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple) -> RunOutcome:
+    env, variant, seed = run
     store = ArtifactStore()
     combo = store.get("train_combo", calls["train_combo"].key, verify=False)
     ev = store.get("evaluate", calls["evaluate"].key, verify=False)
@@ -249,7 +255,7 @@ def _finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: 
     last_epoch = int(history[-1]["epoch"]) if history else 0
     tracker.log_metrics(run_id, final, step=last_epoch)
     for stage in ("train_combo", "train_dynamics", "train_reward"):
-        tracker.client.set_tag(run_id, f"artifact.{stage}", calls[stage].key)
+        tracker.set_tag(run_id, f"artifact.{stage}", calls[stage].key)
     if not tracker.client.list_artifacts(run_id, "models"):
         tracker.log_artifact(run_id, combo.file("policy.pt"), "models")
         for stage, fname in (("train_dynamics", "dynamics.pt"), ("train_reward", "reward.pt")):

@@ -37,7 +37,9 @@ def _client(uri: Optional[str] = None):
 
 
 @contextlib.contextmanager
-def _init_lock(uri: str):
+def _store_lock(uri: str):
+    """Exclusive use of a sqlite store across processes (its first use, and finishing a run that two
+    launches may share); a no-op for tracking servers."""
     if not uri.startswith("sqlite:"):
         yield
         return
@@ -57,7 +59,7 @@ class Tracker:
         self.experiment = experiment
         # Two launches on one sqlite store would race on its schema migration and on creating the
         # experiment: the first use of the store is serialized across processes.
-        with _init_lock(self.uri):
+        with _store_lock(self.uri):
             self.client = _client(self.uri)
             exp = self.client.get_experiment_by_name(experiment)
             if exp is None and not create:
@@ -85,7 +87,7 @@ class Tracker:
             max_results=20, order_by=["attributes.start_time DESC"])
         for r in found:
             if r.info.status in ("RUNNING", "FAILED", "KILLED"):
-                self.client.set_tag(r.info.run_id, "mlflow.parentRunId", parent_id)
+                self.set_tag(r.info.run_id, "mlflow.parentRunId", parent_id)
                 self.client.update_run(r.info.run_id, status="RUNNING")
                 lifecycle.track_run(r.info.run_id, self.uri)
                 return r.info.run_id
@@ -94,6 +96,26 @@ class Tracker:
         lifecycle.track_run(run.info.run_id, self.uri)
         self.log_params(run.info.run_id, params)
         return run.info.run_id
+
+    def exclusive(self):
+        """Hold the store against other launches (a sqlite store; nothing for a server): two grids
+        started together on one home share their child runs, and each finishes them."""
+        return _store_lock(self.uri)
+
+    def set_tag(self, run_id: str, key: str, value: str) -> None:
+        """`client.set_tag`, safe when two launches tag one run at once: MLflow's sqlite store selects,
+        then inserts, so the second writer of a new tag fails on the UNIQUE constraint; on a retry the
+        tag exists and is updated (2 of 40 launches of the concurrency pair failed this way)."""
+        from mlflow.exceptions import MlflowException
+
+        for attempt in range(5):
+            try:
+                self.client.set_tag(run_id, key, value)
+                return
+            except MlflowException as e:
+                if "UNIQUE constraint" not in str(e) or attempt == 4:
+                    raise
+                time.sleep(0.05 * (attempt + 1))
 
     def finish(self, run_id: str, status: str = "FINISHED") -> None:
         self.client.set_terminated(run_id, status=status)
