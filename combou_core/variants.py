@@ -13,6 +13,11 @@ reading or a new ablation is one more entry:
 
 V3's formula in the paper is E_{(s,a)~L∪U}: Q is pushed down on U (pessimism about predicted rewards)
 and pushed up on L only. B2 and V2 treat U as real data, so it is pushed up with L.
+
+The push-down column is read only with `ComboConfig.push_down_states = "variant"`. The default,
+"batch" (OfflineRL-Kit's `rho_s = "mix"`), pushes down at every state of the critic batch, so L's own
+states are pushed down too; the push-up column holds either way. With "variant", v3 pushes Q(L) up
+with nothing pushing down at L's states, and its critic ran away (results/README.md).
 """
 
 from __future__ import annotations

@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# The study behind results/: every command, in the order they were run; rerunnable at any point
+# (finished stages are cache hits, an interrupted COMBO stage resumes from its checkpoint), so a
+# killed machine continues with `bash results/run_study.sh` again.
+#
+#   STUDY=~/combou-study bash results/run_study.sh [pushdown|grid|crosscheck|report|all]   (default all)
+#
+# It runs from a snapshot of this checkout's HEAD ($STUDY/code, made once; delete it to take a newer
+# HEAD) so that editing the checkout never reaches a running worker, with the checkout's .venv
+# (`make install` first). Two jobs at a time on a 2-core machine, niced, one torch thread each.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+STUDY="${STUDY:-$HOME/combou-study}"
+PY="$ROOT/.venv/bin/python"
+WORKERS="${WORKERS:-2}"
+mkdir -p "$STUDY"
+if [ ! -d "$STUDY/code" ]; then
+  git -C "$ROOT" archive --format=tar HEAD --prefix=code/ | tar -x -C "$STUDY"
+fi
+[ -e "$STUDY/code/bench/.venv-d3rlpy" ] || ln -sfn "$ROOT/bench/.venv-d3rlpy" "$STUDY/code/bench/.venv-d3rlpy"
+cd "$STUDY/code"
+export COMBOU_HOME="${COMBOU_HOME:-$STUDY/home}" PYTHONPATH="$STUDY/code" OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
+combou() { nice -n 10 "$PY" -m flows.cli "$@"; }
+what="${1:-all}"
+
+if [ "$what" = pushdown ] || [ "$what" = all ]; then
+  # The push-down comparison: hopper b1 and v3, seeds 0 and 1, under both readings of
+  # combo.push_down_states. The "batch" runs (the default) are the main grid's own runs (same keys).
+  for seed in 0 1; do
+    combou grid --envs hopper --variants b1 v3 --seeds $seed --profile study --name study \
+      --runner process --workers 1 &
+    combou grid --envs hopper --variants b1 v3 --seeds $seed --profile study --name study-pushdown-variant \
+      --set combo.push_down_states=variant --runner process --workers 1
+    wait
+  done
+fi
+if [ "$what" = grid ] || [ "$what" = all ]; then
+  # The 30-run grid (hopper's b1/v3 seeds 0-1 are cache hits from the comparison).
+  combou grid --envs hopper walker2d --variants all --seeds 0 1 2 --profile study --name study \
+    --runner process --workers "$WORKERS"
+fi
+if [ "$what" = crosscheck ] || [ "$what" = all ]; then
+  # BC on L (3 seeds) and d3rlpy 1.1.1's COMBO (b1, UDS; 2 seeds), same splits, same 100k steps.
+  # crosscheck.py appends rows: a rerun of this step adds rows (results/README.md names the ones used).
+  bash "$ROOT/bench/setup_d3rlpy.sh"
+  nice -n 10 "$PY" bench/crosscheck.py bc --env hopper walker2d --seeds 0 1 2 --steps 100000 --make-split \
+    --out "$STUDY/crosscheck.csv"
+  nice -n 10 "$PY" bench/crosscheck.py d3rlpy --env hopper walker2d --seeds 0 1 --steps 100000 \
+    --out "$STUDY/crosscheck.csv"
+fi
+if [ "$what" = report ] || [ "$what" = all ]; then
+  combou report --name study --out "$ROOT/results/study"
+  combou report --name study-pushdown-variant --out "$ROOT/results/pushdown-variant"
+  [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
+fi
