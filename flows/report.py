@@ -22,7 +22,9 @@ are taken. The table says where it was applied and how many evaluations it dropp
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -134,7 +136,8 @@ def iqm_interval(finals: dict[str, list[float]], reps: int = 2000, seed: int = 0
     scores = {k: np.asarray(v, dtype=float)[:, None] for k, v in finals.items() if v}  # runs x 1 task
     if not scores:
         return {}
-    with warnings.catch_warnings():  # arch's notice about rliable's use of `random_state`
+    # arch's notice about rliable's use of `random_state`, and rliable's own progress prints
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
         warnings.simplefilter("ignore", FutureWarning)
         point, ci = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
                                                random_state=np.random.RandomState(seed))
