@@ -22,9 +22,8 @@ are taken. The table says where it was applied and how many evaluations it dropp
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import io
+import logging
 import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -136,11 +135,18 @@ def iqm_interval(finals: dict[str, list[float]], reps: int = 2000, seed: int = 0
     scores = {k: np.asarray(v, dtype=float)[:, None] for k, v in finals.items() if v}  # runs x 1 task
     if not scores:
         return {}
-    # arch's notice about rliable's use of `random_state`, and rliable's own progress prints
-    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-        warnings.simplefilter("ignore", FutureWarning)
-        point, ci = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
-                                               random_state=np.random.RandomState(seed))
+    # arch's notice about rliable's use of `random_state`, and rliable's per-method log line (absl's
+    # logger, which prints through the root logger the CLI sets to INFO)
+    absl_logger = logging.getLogger("absl")
+    level = absl_logger.level
+    absl_logger.setLevel(logging.WARNING)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            point, ci = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]),
+                                                   reps=reps, random_state=np.random.RandomState(seed))
+    finally:
+        absl_logger.setLevel(level)
     return {k: (float(point[k][0]), float(ci[k][0, 0]), float(ci[k][1, 0])) for k in scores}
 
 
