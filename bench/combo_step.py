@@ -9,7 +9,8 @@ For every config and thread count (each thread count in its own subprocess):
     forward and backward layouts), measured in the same process between the timing rounds;
     matmul_gflops = flops / floor; floor_ratio = step time / floor (paired per round, median).
 
-Configs: paper (ComboConfig() defaults, variant b1: push-down on the 128 model rows), paper_v3 (v3:
+Configs: paper (ComboConfig() defaults but push_down_states="variant", variant b1: push-down on the
+128 model rows), paper_v3 (v3:
 192 push-down rows, model + U), d3rlpy (d3rlpy 1.1.1's COMBO defaults: 256x256 nets, b1, 10 samples).
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/combo_step.py                  # all configs, 1 and 2 threads
@@ -48,7 +49,10 @@ def build_trainer(name: str, seed: int = 0, n_labeled: int = 10_000, n_unlabeled
     from combou_core.dynamics import ProbabilisticEnsemble
     from combou_core.variants import VARIANTS
 
-    cfg = ComboConfig()
+    # Push-down at the variant's rows (b1: the 128 model rows), as every figure in RESULTS.md was
+    # measured and as d3rlpy does; the default "batch" reading pushes down at all 256 rows
+    # (bench/study_steps.py times both).
+    cfg = ComboConfig(push_down_states="variant")
     variant = VARIANTS["b1"]
     if name == "paper_v3":
         variant = VARIANTS["v3"]
