@@ -35,9 +35,15 @@ if [ "$what" = pushdown ] || [ "$what" = all ]; then
   done
 fi
 if [ "$what" = grid ] || [ "$what" = all ]; then
-  # The 30-run grid (hopper's b1/v3 seeds 0-1 are cache hits from the comparison).
-  combou grid --envs hopper walker2d --variants all --seeds 0 1 2 --profile study --name study \
-    --runner process --workers "$WORKERS"
+  # The 30-run grid (hopper's b1/v3 seeds 0-1 are cache hits from the comparison), one launch per
+  # (seed, env): a grid marks its MLflow runs FINISHED when it ends, so `report` sees each slice as it
+  # lands. Together they are `combou grid --envs hopper walker2d --variants all --seeds 0 1 2`.
+  for seed in 0 1 2; do
+    for env in hopper walker2d; do
+      combou grid --envs $env --variants all --seeds $seed --profile study --name study \
+        --runner process --workers "$WORKERS"
+    done
+  done
 fi
 if [ "$what" = crosscheck ] || [ "$what" = all ]; then
   # BC on L (3 seeds) and d3rlpy 1.1.1's COMBO (b1, UDS; 2 seeds), same splits, same 100k steps.
