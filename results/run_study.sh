@@ -5,8 +5,9 @@
 #
 #   STUDY=~/combou-study bash results/run_study.sh [pushdown|grid|crosscheck|report|all]   (default all)
 #
-# It runs from a snapshot of this checkout's HEAD ($STUDY/code, made once; delete it to take a newer
-# HEAD) so that editing the checkout never reaches a running worker, with the checkout's .venv
+# It runs from a snapshot of this checkout's HEAD ($STUDY/code, remade when HEAD moves; artifact keys
+# hash configs, not code, so a new snapshot reuses every cached stage) so that editing the checkout
+# never reaches a running worker, with the checkout's .venv
 # (`make install` first). Two jobs at a time on a 2-core machine, niced, one torch thread each.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -14,8 +15,11 @@ STUDY="${STUDY:-$HOME/combou-study}"
 PY="$ROOT/.venv/bin/python"
 WORKERS="${WORKERS:-2}"
 mkdir -p "$STUDY"
-if [ ! -d "$STUDY/code" ]; then
+head="$(git -C "$ROOT" rev-parse HEAD)"
+if [ "$(cat "$STUDY/code/.commit" 2>/dev/null)" != "$head" ]; then  # a newer HEAD: a fresh snapshot
+  rm -rf "$STUDY/code"
   git -C "$ROOT" archive --format=tar HEAD --prefix=code/ | tar -x -C "$STUDY"
+  echo "$head" > "$STUDY/code/.commit"
 fi
 [ -e "$STUDY/code/bench/.venv-d3rlpy" ] || ln -sfn "$ROOT/bench/.venv-d3rlpy" "$STUDY/code/bench/.venv-d3rlpy"
 cd "$STUDY/code"
