@@ -65,3 +65,12 @@ def discounted_returns(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.
             out[start + i] = g
         start = end + 1
     return out
+
+
+def final_and_best(values, window: int) -> tuple[float, float]:
+    """(mean of the last `window` evaluations, best evaluation): the run's final and best scores.
+    Both are NaN when there is no evaluation."""
+    v = np.asarray(values, dtype=float)
+    if not len(v):
+        return float("nan"), float("nan")
+    return float(v[-window:].mean()), float(v.max())

@@ -33,6 +33,7 @@ from typing import Optional
 import numpy as np
 
 from combou_core.errors import CombouError
+from combou_core.evaluation import final_and_best
 from combou_core.variants import VARIANTS
 from pipeline.store import combou_home
 
@@ -92,6 +93,10 @@ class RunRecord:
     final_window: int
     keep: int = -1
     """Evaluations kept (all unless the collapse rule cut the curve)."""
+    push_up: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+    """(epochs, q/push_up) for the Q plot."""
+    ref_return: Optional[float] = None
+    """ref/data_return: L's discounted Monte-Carlo return."""
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -100,22 +105,21 @@ class RunRecord:
 
     @property
     def final(self) -> float:
-        kept = self.scores[: self.keep]
-        return float(np.mean(kept[-self.final_window:])) if len(kept) else float("nan")
+        return final_and_best(self.scores[: self.keep], self.final_window)[0]
 
     @property
     def best(self) -> float:
-        kept = self.scores[: self.keep]
-        return float(np.max(kept)) if len(kept) else float("nan")
+        return final_and_best(self.scores[: self.keep], self.final_window)[1]
 
     def row(self) -> dict:
-        kept_r = self.returns[: self.keep]
+        final_r, best_r = final_and_best(self.returns[: self.keep], self.final_window)
+        q = self.push_up[1]
         return {"env": self.env, "variant": self.variant, "seed": self.seed, "final": round(self.final, 3),
-                "best": round(self.best, 3),
-                "final_return": round(float(np.mean(kept_r[-self.final_window:])), 2) if len(kept_r) else "",
-                "best_return": round(float(np.max(kept_r)), 2) if len(kept_r) else "",
+                "best": round(self.best, 3), "final_return": round(final_r, 2), "best_return": round(best_r, 2),
                 "evaluations": len(self.scores), "dropped_after_collapse": len(self.scores) - self.keep,
-                "final_window": self.final_window, "mlflow_run_id": self.run_id, **self.extra}
+                "final_window": self.final_window, "mlflow_run_id": self.run_id,
+                "q_push_up_last": round(float(q[-1]), 2) if len(q) else "",
+                "ref_data_return": round(self.ref_return, 2) if self.ref_return is not None else "", **self.extra}
 
 
 def smooth(y: np.ndarray, weight: float = 0.6) -> np.ndarray:
@@ -189,15 +193,14 @@ def records(tr: Tracker, children, collapse: Optional[CollapseRule] = None) -> l
         _, returns = _history(tr, r.info.run_id, "eval/return")
         _, epoch_s = _history(tr, r.info.run_id, "time/epoch_s")
         _, eval_s = _history(tr, r.info.run_id, "time/eval_s")
-        _, push_up = _history(tr, r.info.run_id, "q/push_up")
+        push_up = _history(tr, r.info.run_id, "q/push_up")
         _, ref = _history(tr, r.info.run_id, "ref/data_return")
         window = int(float(r.data.params.get("run.final_window", 10)))
         extra = {"combo_seconds": round(float(epoch_s.sum() + eval_s.sum()), 1),
-                 "q_push_up_last": round(float(push_up[-1]), 2) if len(push_up) else "",
-                 "ref_data_return": round(float(ref[-1]), 2) if len(ref) else "",
                  **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "")
                     for s in ("train_combo", "train_dynamics", "train_reward")}}
-        rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, extra=extra)
+        rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, push_up=push_up,
+                        ref_return=float(ref[-1]) if len(ref) else None, extra=extra)
         if collapse is not None and env in collapse.envs:
             rec.keep = collapse.cut(scores)
         out.append(rec)
@@ -242,39 +245,34 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
     return "\n".join(lines)
 
 
-def _plot(recs: list[RunRecord], env: str, key: str, path: Path, tr: Tracker) -> None:
+def _plot(recs: list[RunRecord], env: str, kind: str, path: Path) -> None:
+    """kind "curves": the smoothed evaluation curve (cut where the collapse rule cut it); kind "q":
+    q/push_up against L's discounted return."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    ref = None
     for v in VARIANTS:
         rs = [r for r in recs if r.env == env and r.variant == v]
-        if not rs:
-            continue
-        if key == "eval/normalized_score":
-            series = [(r.epochs[: r.keep], smooth(r.scores[: r.keep])) for r in rs]
-        else:
-            series = [_history(tr, r.run_id, key) for r in rs]
-            ref = ref if ref is not None else next((r.extra["ref_data_return"] for r in rs if r.extra["ref_data_return"] != ""), None)
+        series = [(r.epochs[: r.keep], smooth(r.scores[: r.keep])) if kind == "curves" else r.push_up for r in rs]
         series = [(x, y) for x, y in series if len(x)]
         if not series:
             continue
         n = min(len(x) for x, _ in series)
-        steps = series[0][0][:n]
         ys = np.stack([y[:n] for _, y in series])
         mean, std = ys.mean(0), ys.std(0)
-        ax.plot(steps, mean, label=f"{v.upper()} {VARIANTS[v].description} (n={len(series)})")
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
-    if key == "eval/normalized_score":
+        ax.plot(series[0][0][:n], mean, label=f"{v.upper()} {VARIANTS[v].description} (n={len(series)})")
+        ax.fill_between(series[0][0][:n], mean - std, mean + std, alpha=0.2)
+    if kind == "curves":
         ax.set_ylabel("normalized score")
         ax.set_title(f"{env}: evaluation during training (smoothed, ± std over seeds)")
     else:
+        ref = next((r.ref_return for r in recs if r.env == env and r.ref_return is not None), None)
         if ref is not None:
-            ax.axhline(float(ref), color="k", ls="--", lw=1, label="ref/data_return (L's discounted MC return)")
-        ax.set_ylabel(key)
+            ax.axhline(ref, color="k", ls="--", lw=1, label="ref/data_return (L's discounted MC return)")
+        ax.set_ylabel("q/push_up")
         ax.set_title(f"{env}: Q at the push-up pairs (± std over seeds)")
     ax.set_xlabel("epoch")
     ax.legend(fontsize=8)
@@ -302,9 +300,9 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
             w.writerow(r.row())
     pngs = []
     for e in sorted({r.env for r in recs}):
-        for key, stem in (("eval/normalized_score", "curves"), ("q/push_up", "q")):
-            png = out / f"{stem}_{e}.png"
-            _plot(recs, e, key, png, tr)
+        for kind in ("curves", "q"):
+            png = out / f"{kind}_{e}.png"
+            _plot(recs, e, kind, png)
             pngs.append(png)
     full = md + "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in pngs) + "\n"
     (out / "report.md").write_text(full)

@@ -33,7 +33,7 @@ from combou_core.config import ComboConfig, EnsembleConfig
 from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
 from combou_core.envs import REF_RETURNS, env_spec, resolve_env_id, short_name, termination_fn
 from combou_core.errors import CombouError
-from combou_core.evaluation import discounted_returns, evaluate
+from combou_core.evaluation import discounted_returns, evaluate, final_and_best
 from combou_core.labeling import rewards_for
 from combou_core.nets import TanhGaussianActor
 from combou_core.variants import VariantSpec
@@ -259,9 +259,10 @@ def compute_evaluate(call, inputs, out, ctx, scratch) -> dict:
     scores = [h["eval/normalized_score"] for h in history if "eval/normalized_score" in h]
     returns = [h["eval/return"] for h in history if "eval/return" in h]
     if scores:
-        window = scores[-c["final_window"]:]
-        metrics.update({"final/normalized_score": float(np.mean(window)), "best/normalized_score": float(max(scores)),
-                        "final/return": float(np.mean(returns[-c["final_window"]:])), "best/return": float(max(returns))})
+        final, best = final_and_best(scores, c["final_window"])
+        final_r, best_r = final_and_best(returns, c["final_window"])
+        metrics.update({"final/normalized_score": final, "best/normalized_score": best,
+                        "final/return": final_r, "best/return": best_r})
     (out / "eval.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
