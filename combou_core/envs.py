@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import TYPE_CHECKING, Callable, Optional
 
 import gymnasium as gym
-import torch
+
+if TYPE_CHECKING:  # torch is imported where termination functions are made: `combou data list` needs none
+    import torch
 
 from .errors import CombouError
 
@@ -76,7 +78,7 @@ def env_spec(env_id: str) -> EnvSpec:
         env.close()
 
 
-TerminationFn = Callable[[torch.Tensor], torch.Tensor]
+TerminationFn = Callable[["torch.Tensor"], "torch.Tensor"]
 
 
 def _within(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
@@ -85,6 +87,8 @@ def _within(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
 
 def termination_fn(env_id: str) -> TerminationFn:
     """A function next_obs (B, obs_dim) -> terminated (B,) bool matching the env's `terminated`."""
+    import torch
+
     env = gym.make(env_id)
     u = env.unwrapped
     env.close()

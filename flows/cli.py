@@ -145,9 +145,14 @@ def cmd_report(args) -> int:
 
 
 def cmd_ui(args) -> int:
+    from .mlflow_view import base_url, runs_url
     from .servers import mlflow_ui
+    from .tracking import grid_to_browse
 
-    return mlflow_ui(args.host, args.port)
+    grid = grid_to_browse(args.name)  # an unknown grid fails here (exit 2), before any server starts
+    page = runs_url(base_url(args.host, args.port), grid[1] if grid else None)
+    print(f"grid {grid[0]}: {page}" if grid else f"no grid in the store yet; experiments: {page}", flush=True)
+    return mlflow_ui(args.host, args.port, page, open_browser=args.open)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -195,7 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="only once the running best is at least this (normalized score)")
     rep.set_defaults(func=cmd_report)
 
-    ui = sub.add_parser("ui", help="the MLflow UI on the project's tracking store")
+    ui = sub.add_parser("ui", help="the MLflow UI on the project's tracking store; prints the URL of a grid's runs")
+    ui.add_argument("--name", default=None, help="grid (MLflow experiment) to show (default: the grid launched last)")
+    ui.add_argument("--open", action="store_true", help="open the URL in the browser once the server answers")
     ui.add_argument("--host", default="127.0.0.1")
     ui.add_argument("--port", type=int, default=5000)
     ui.set_defaults(func=cmd_ui)

@@ -29,7 +29,7 @@ import urllib.request
 from pathlib import Path
 from typing import Callable, Optional
 
-from . import prefect_template
+from . import mlflow_view, prefect_template
 from .tracking import tracking_uri
 
 LOOPBACK = "127.0.0.1"
@@ -50,13 +50,18 @@ class _Stop(Exception):
         self.signum = signum
 
 
-def mlflow_ui(host: str = LOOPBACK, port: int = 5000) -> int:
+def mlflow_ui(host: str = LOOPBACK, port: int = 5000, page: Optional[str] = None, open_browser: bool = False) -> int:
     """`combou ui`: the MLflow server in the foreground, its output on this terminal. It runs in a
     session of its own (a `ManagedProcess`, SIGTERMed if this process dies even by SIGKILL), so SIGINT
     (Ctrl-C) or SIGTERM to this process ends it and every process under it (its uvicorn or gunicorn
-    workers), and the port is free again; the exit code is then 130 or 143."""
+    workers), and the port is free again; the exit code is then 130 or 143. With `open_browser`, `page`
+    (default: the UI's front page) opens in the user's browser once the server answers."""
+    import webbrowser
+
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     cmd = mlflow_server_command(host, port)
+    base = mlflow_view.base_url(host, port)
+    page = page or base
 
     def stop(signum, frame):
         raise _Stop(signum)
@@ -64,8 +69,13 @@ def mlflow_ui(host: str = LOOPBACK, port: int = 5000) -> int:
     before = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     srv = None
     try:
-        print(f"MLflow UI on http://{host}:{port} (store {tracking_uri()}); Ctrl-C stops it", flush=True)
-        srv = ManagedProcess("mlflow-ui", cmd, env, None, f"http://{host}:{port}", die_with_parent=True)
+        print(f"MLflow UI on {base} (store {tracking_uri()}); Ctrl-C stops it", flush=True)
+        srv = ManagedProcess("mlflow-ui", cmd, env, None, base, _http_ok(f"{base}/health", b"OK"),
+                             die_with_parent=True)
+        if open_browser:
+            srv.wait_healthy(timeout=180)
+            if not webbrowser.open(page):
+                print(f"no browser found to open; open {page} by hand", file=sys.stderr, flush=True)
         return srv.wait(timeout=float("inf"), interval=5.0)  # noting its workers every 5 s
     except _Stop as e:
         if srv is not None:

@@ -20,7 +20,7 @@ from typing import Any, Iterable, Optional
 from combou_core.errors import CombouError
 from pipeline.store import combou_home
 
-from . import lifecycle
+from . import lifecycle, mlflow_view
 
 MAX_PARAM_LEN = 500
 
@@ -53,6 +53,37 @@ def _store_lock(uri: str):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def _store_missing(uri: str) -> bool:
+    return uri.startswith("sqlite:") and not Path(uri.removeprefix("sqlite:///")).exists()
+
+
+def grid_to_browse(name: Optional[str], uri: Optional[str] = None) -> Optional[tuple[str, str]]:
+    """(grid name, experiment id) that `combou ui` opens: the grid `name`, or without one the grid whose
+    latest launch started last; None when the store holds no grid yet. An unknown `name` is a
+    CombouError naming the grids there. The experiment gets the UI's tags if it lacks them."""
+    uri = uri or tracking_uri()
+    if _store_missing(uri):  # reading it would create an empty store: say so instead
+        if name is not None:
+            raise CombouError(f"no grid {name!r}: no tracking store at {uri} yet (run a grid first)")
+        return None
+    client = _client(uri)
+    if name is None:
+        exps = client.search_experiments()
+        latest = client.search_runs([e.experiment_id for e in exps], filter_string="tags.`combou.role` = 'grid'",
+                                    order_by=["attributes.start_time DESC"], max_results=1) if exps else []
+        if not latest:
+            return None
+        name = client.get_experiment(latest[0].info.experiment_id).name
+    exp = client.get_experiment_by_name(name)
+    if exp is None or exp.lifecycle_stage != "active":
+        grids = sorted(e.name for e in client.search_experiments() if e.name != "Default")
+        raise CombouError(f"no grid {name!r} in {uri}: " + (f"the grids there are {', '.join(grids)}" if grids
+                                                            else "it holds no grid yet"))
+    tracker = Tracker(name, uri, create=False)
+    tracker.ensure_ui_tags()
+    return name, tracker.experiment_id
+
+
 class Tracker:
     def __init__(self, experiment: str = "combou", uri: Optional[str] = None, create: bool = True):
         self.uri = uri or tracking_uri()
@@ -68,9 +99,19 @@ class Tracker:
                 artifact_root = None
                 if self.uri.startswith("sqlite:"):  # keep artifacts beside the database, not in the cwd
                     artifact_root = (Path(self.uri.removeprefix("sqlite:///")).parent / "mlartifacts").as_uri()
-                self.experiment_id = self.client.create_experiment(experiment, artifact_location=artifact_root)
+                # Tagged so that MLflow's UI opens it as model training with our saved runs view.
+                self.experiment_id = self.client.create_experiment(
+                    experiment, artifact_location=artifact_root, tags=mlflow_view.experiment_tags())
             else:
                 self.experiment_id = exp.experiment_id
+
+    def ensure_ui_tags(self) -> None:
+        """Give an experiment made before these tags existed the experiment kind and the saved runs view
+        (a kind someone chose in the UI is kept)."""
+        have = self.client.get_experiment(self.experiment_id).tags
+        for key, value in mlflow_view.experiment_tags().items():
+            if key not in have:
+                self.client.set_experiment_tag(self.experiment_id, key, value)
 
     # --- runs ------------------------------------------------------------------------------------
     def start_parent(self, name: str, params: dict[str, Any], tags: dict[str, str]) -> str:

@@ -1,6 +1,8 @@
 """CLI sub-commands for the data layer: `data generate|import|list|show` and `expert train`.
 
 The main CLI calls `register(subparsers)`; each handler takes the parsed args and returns an exit code.
+Handlers import what they use (torch, h5py, gymnasium) themselves, so that `combou --help` and
+`combou data list` start without them (bench/cli_start.py).
 User errors are raised as CombouError subclasses (the main CLI prints them as one line, exit 2).
 Commands that make a dataset print its id (the artifact key) as the last line of stdout.
 """
@@ -12,9 +14,6 @@ import json
 import sys
 from pathlib import Path
 
-from combou_core.envs import resolve_env_id, short_name
-from pipeline import expert as expert_mod
-from pipeline.dataset import (DATASET_STAGE, DataError, dataset_key, find_dataset_artifact, save_dataset_artifact)
 from pipeline.store import ArtifactStore, file_digest
 
 
@@ -63,11 +62,13 @@ def register(subparsers) -> None:
     t.add_argument("--env", required=True)
     t.add_argument("--steps", type=_positive_int, default=1_000_000)
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--out", type=Path, default=expert_mod.SHIPPED_DIR, help="output directory (default: shipped)")
+    t.add_argument("--out", type=Path, default=None, help="output directory (default: the shipped experts)")
     t.set_defaults(func=cmd_expert_train)
 
 
 def _store_or_reuse(store: ArtifactStore, config: dict, make, name=None) -> int:
+    from pipeline.dataset import DATASET_STAGE, dataset_key, save_dataset_artifact
+
     key = dataset_key(config)
     art = store.get(DATASET_STAGE, key)
     if art is not None:
@@ -83,6 +84,8 @@ def _store_or_reuse(store: ArtifactStore, config: dict, make, name=None) -> int:
 
 
 def cmd_generate(args) -> int:
+    from combou_core.envs import resolve_env_id
+    from pipeline import expert as expert_mod
     from pipeline.stages import StageContext, generation_call, run_stage  # the pipeline's own stage
 
     env_id = resolve_env_id(args.env)
@@ -101,6 +104,8 @@ def cmd_generate(args) -> int:
 
 
 def cmd_import(args) -> int:
+    from combou_core.envs import resolve_env_id, short_name
+    from pipeline.dataset import DataError
     from pipeline.importers import find_minari, import_d4rl, import_minari
 
     env_id = resolve_env_id(args.env) if args.env else None
@@ -128,6 +133,8 @@ def cmd_import(args) -> int:
 
 
 def cmd_list(args) -> int:
+    from pipeline.dataset import DATASET_STAGE
+
     store = ArtifactStore()
     arts = store.list(DATASET_STAGE)
     if not arts:
@@ -141,6 +148,8 @@ def cmd_list(args) -> int:
 
 
 def cmd_show(args) -> int:
+    from pipeline.dataset import find_dataset_artifact
+
     a = find_dataset_artifact(ArtifactStore(), args.id)
     info = {"id": a.key, "name": a.manifest.get("name"), **a.metrics, "config": a.manifest.get("config")}
     if args.json:
@@ -152,14 +161,18 @@ def cmd_show(args) -> int:
 
 
 def cmd_expert_train(args) -> int:
+    from combou_core.envs import resolve_env_id, short_name
+    from pipeline import expert as expert_mod
+
     env_id = resolve_env_id(args.env)
+    out = Path(args.out) if args.out is not None else expert_mod.SHIPPED_DIR
     store = ArtifactStore()
     # The checkpoint lives in the store's scratch space, so a killed run resumes where it stopped.
     ckpt = store.scratch_dir("expert", f"{short_name(env_id)}-s{args.seed}") / "checkpoint.pt"
-    card = expert_mod.train_expert(env_id, args.steps, Path(args.out), ckpt, seed=args.seed)
+    card = expert_mod.train_expert(env_id, args.steps, out, ckpt, seed=args.seed)
     if card:
         print(f"expert {env_id}: eval return {card['eval_return']:.1f}, sampled return "
-              f"{card['sampled_return']:.1f} -> {Path(args.out) / short_name(env_id)}.pt")
+              f"{card['sampled_return']:.1f} -> {out / short_name(env_id)}.pt")
     else:
-        print(f"no new best expert for {env_id} in this run (see {Path(args.out)})")
+        print(f"no new best expert for {env_id} in this run (see {out})")
     return 0
