@@ -22,7 +22,7 @@ demo: install
 	COMBOU_HOME=$(DEMO_HOME) $(VENV)/bin/combou report --name demo
 	@echo
 	@echo "Artifacts: $(DEMO_HOME)/artifacts   Report: $(DEMO_HOME)/reports/demo/report.md"
-	@echo "Browse the runs: COMBOU_HOME=$(DEMO_HOME) $(VENV)/bin/combou ui   (then open http://127.0.0.1:5000)"
+	@echo "Browse the runs: COMBOU_HOME=$(DEMO_HOME) $(VENV)/bin/combou ui --name demo --open   (it prints the runs table's URL)"
 
 test: install
 	OMP_NUM_THREADS=1 $(VENV)/bin/pytest -q --durations=15
