@@ -31,7 +31,7 @@ RUN_TAGS = ("env", "variant", "seed")
 
 
 def column(kind: str, key: str) -> str:
-    """A runs-table column id as the UI writes it (`metrics.\`final/normalized_score\``)."""
+    """A runs-table column id as the UI writes it: metrics.`final/normalized_score`."""
     return f"{kind}.`{key}`"
 
 
@@ -69,12 +69,10 @@ def base_url(host: str, port: int) -> str:
     return f"http://{'127.0.0.1' if host in ('0.0.0.0', '::', '') else host}:{port}"
 
 
-def runs_url(base: str, experiment_id: Optional[str], view: bool = True) -> str:
-    """The grid's runs table in the Model-training view (the UI routes after `#`); without an
-    experiment, the experiment list."""
+def runs_url(base: str, experiment_id: Optional[str]) -> str:
+    """The grid's runs table in the Model-training view, with our saved view (the UI routes after
+    `#`); without an experiment, the experiment list."""
     if experiment_id is None:
         return f"{base}/#/experiments"
-    query = {"workflowType": "machine_learning"}
-    if view:
-        query["viewStateShareKey"] = RUNS_VIEW_ID
+    query = {"workflowType": "machine_learning", "viewStateShareKey": RUNS_VIEW_ID}
     return f"{base}/#/experiments/{experiment_id}/runs?{urlencode(query)}"

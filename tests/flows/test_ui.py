@@ -87,30 +87,30 @@ def test_ui_without_a_store_exits_2_and_creates_none(tmp_path, monkeypatch, caps
     assert list(tmp_path.iterdir()) == []
 
 
-def test_ui_prints_the_grids_url_and_its_server_serves_that_experiment(store, tmp_path):
+def test_ui_prints_the_grids_url_opens_it_once_served_and_serves_that_experiment(store, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    ui = subprocess.Popen([sys.executable, "-m", "flows.cli", "ui", "--name", "older", "--port", str(port)],
-                          env=child_env(store["home"]), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                          text=True, start_new_session=True)
+    opened = tmp_path / "opened"
+    browser = tmp_path / "browser"  # what `webbrowser` runs for --open (BROWSER): notes the URL
+    browser.write_text(f'#!/bin/sh\necho "$1" > {opened}.tmp && mv {opened}.tmp {opened}\n')
+    browser.chmod(0o755)
+    ui = subprocess.Popen([sys.executable, "-m", "flows.cli", "ui", "--name", "older", "--port", str(port), "--open"],
+                          env=child_env(store["home"], BROWSER=str(browser)), cwd=ROOT, stdout=subprocess.PIPE,
+                          stderr=subprocess.DEVNULL, text=True, start_new_session=True)
     try:
         line = ui.stdout.readline().strip()
         m = URL.match(line)
         assert m, line
         assert (m[1], int(m[3]), m[4]) == ("older", port, store["older"])
         assert m[5] == "workflowType=machine_learning&viewStateShareKey=combou-runs"
+        assert poll(lambda: opened.exists() or ui.poll() is not None, 300, 0.25) and opened.exists(), ui.poll()
+        assert opened.read_text().strip() == m[2]
+        # opened only once the server answered: the experiment in the URL is served at once
         api = f"http://127.0.0.1:{port}/api/2.0/mlflow/experiments/get?experiment_id={m[4]}"
-
-        def served():
-            try:
-                with urllib.request.urlopen(api, timeout=2) as r:
-                    return json.load(r)["experiment"]
-            except OSError:
-                return ui.poll() is not None and {"exited": ui.returncode}
-
-        exp = poll(served, 300, 0.25)
-        assert exp.get("name") == "older", exp
+        with urllib.request.urlopen(api, timeout=10) as r:
+            exp = json.load(r)["experiment"]
+        assert exp["name"] == "older"
         assert {t["key"]: t["value"] for t in exp["tags"]}["mlflow.experimentKind"] == "custom_model_development"
     finally:
         ui.send_signal(signal.SIGTERM)
