@@ -1,10 +1,12 @@
 """What the MLflow UI shows of a grid: the URL of its runs table and the saved view that URL opens.
 
-MLflow 3.x opens an experiment on its GenAI pages unless told otherwise. Three things, all read by the
-UI that ships with MLflow (checked in 3.18's JS bundle), make a grid open on its runs table:
+MLflow 3.x opens an experiment on its GenAI pages unless told otherwise. What the UI that ships with
+MLflow reads (checked in 3.18's JS bundle, and in headless Chromium):
   - the experiment tag `mlflow.experimentKind` = `custom_model_development` (set when the tracker
-    creates the experiment): the UI then treats it as model training, not GenAI;
-  - `workflowType=machine_learning` in the URL: the sidebar's "Model training" view;
+    creates the experiment): the kind MLflow's own kind selector records. On its own it does not move
+    the UI off GenAI: the sidebar's GenAI / Model training switch is a per-browser setting, GenAI at
+    first, so the plain experiment URL still opens "Send your first trace";
+  - `workflowType=machine_learning` in the URL: the "Model training" side, the runs table;
   - a saved view (MLflow >= 3.15 "Views" menu), stored on the server as the experiment tag
     `mlflow.sharedViewState.<id>` and opened by `viewStateShareKey=<id>` in the URL. Ours selects the
     score columns, sorts by `final/normalized_score` and filters to the per-run child runs, which the
