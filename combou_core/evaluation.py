@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Callable, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -19,15 +19,22 @@ def evaluate(
     seed: int,
     deterministic: bool = True,
     refs: Optional[tuple[float, float]] = None,
+    on_frame: Optional[Callable[[int, np.ndarray], None]] = None,
 ) -> dict[str, float]:
-    """Run `episodes` episodes (env i seeded `seed + i`) and return `eval/*` metrics."""
+    """Run `episodes` episodes (env i seeded `seed + i`) and return `eval/*` metrics.
+
+    `on_frame(i, rgb)`, if given, receives episode i's frames as they are rendered (offscreen,
+    `render_mode="rgb_array"`): one after the reset and one after each of its steps, so an episode of
+    length L gives L + 1 frames. Rendering does not change the episodes or the metrics."""
     device = next(actor.parameters()).device
-    envs = gym.make_vec(env_id, num_envs=episodes, vectorization_mode="sync")
+    render = {"render_mode": "rgb_array"} if on_frame is not None else {}
+    envs = gym.make_vec(env_id, num_envs=episodes, vectorization_mode="sync", **render)
     try:
         obs, _ = envs.reset(seed=seed)
         returns = np.zeros(episodes)
         lengths = np.zeros(episodes, dtype=np.int64)
         running = np.ones(episodes, dtype=bool)
+        _frames(envs, running, on_frame)
         while running.any():
             with torch.no_grad():
                 o = torch.as_tensor(obs, dtype=torch.float32, device=device)
@@ -35,6 +42,7 @@ def evaluate(
             obs, rew, term, trunc, _ = envs.step(act)
             returns += rew * running
             lengths += running
+            _frames(envs, running, on_frame)  # the state each running episode's step reached
             running &= ~(term | trunc)  # each env's first episode only; later ones are ignored
     finally:
         envs.close()
@@ -45,6 +53,12 @@ def evaluate(
         out["eval/normalized_score"] = float(np.mean(scores))
         out["eval/normalized_score_std"] = float(np.std(scores))
     return out
+
+
+def _frames(envs, running: np.ndarray, on_frame) -> None:
+    if on_frame is not None:
+        for i in np.flatnonzero(running):
+            on_frame(int(i), envs.envs[i].render())  # a sync vector env's sub-envs, rendered one by one
 
 
 def discounted_returns(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.ndarray, gamma: float) -> np.ndarray:

@@ -14,7 +14,14 @@ ENV PYTHONUNBUFFERED=1 \
     GIT_PYTHON_REFRESH=quiet \
     COMBOU_HOME=/data/combou \
     PREFECT_HOME=/data/prefect \
-    PREFECT_SERVER_ANALYTICS_ENABLED=false
+    PREFECT_SERVER_ANALYTICS_ENABLED=false \
+    MUJOCO_GL=egl
+
+# Offscreen MuJoCo rendering (`combou render`, the render stage): EGL with Mesa's software rasterizer
+# (llvmpipe), no display or GPU needed. libegl1 is the package `combou render` names when EGL is missing.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libopengl0 libgl1-mesa-dri \
+    && rm -rf /var/lib/apt/lists/*
 
 # The CPU build of torch 2.13.0 first: the project's `torch>=2.13,<2.14` would otherwise pull the
 # multi-GB CUDA build from PyPI.

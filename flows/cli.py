@@ -19,7 +19,8 @@ from combou_core.variants import VARIANTS  # noqa: E402
 from . import lifecycle  # noqa: E402
 from .servers import ServerError  # noqa: E402
 
-STAGE_NAMES = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "evaluate")
+STAGE_NAMES = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "evaluate",
+               "render")
 
 
 def _variants(names: list[str]) -> list[str]:
@@ -153,6 +154,8 @@ def cmd_ui(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from pipeline import datacli
 
+    from . import policycli
+
     p = argparse.ArgumentParser(prog="combou", description="COMBO with unlabeled data: pipeline, grids, reports")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -200,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     ui.add_argument("--port", type=int, default=5000)
     ui.set_defaults(func=cmd_ui)
 
+    policycli.register(sub)
     datacli.register(sub)
     return p
 

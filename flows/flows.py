@@ -28,7 +28,7 @@ from prefect.cache_policies import CacheKeyFnPolicy  # noqa: E402
 from combou_core.envs import short_name  # noqa: E402
 from combou_core.variants import VARIANTS, VariantSpec  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
-from pipeline.stages import StageCall, StageContext, plan_run, run_stage  # noqa: E402
+from pipeline.stages import StageCall, StageContext, plan_calls, plan_run, run_stage  # noqa: E402
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 
 from . import lifecycle  # noqa: E402
@@ -121,11 +121,21 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     specs = [VARIANTS[v] for v in variants]
     plans = {(e, v.name, s): plan_run(cfg, e, v, s, store) for e in envs for v in specs for s in seeds}
     force_keys = _force_keys(plans, force_stages, force_scope or {}, downstream)
+    if any("render" in calls for calls in plans.values()):
+        _require_gl()
     task_runner = make_task_runner(runner, workers, address, cfg.run.threads, device=cfg.run.device)
     f = grid_flow.with_options(task_runner=task_runner, flow_run_name=f"{name}")
     runs = [list(k) for k in plans]
     with _flow_api(lambda: Tracker(name)):  # MLflow's import and store setup while the API boots
         return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress)
+
+
+def _require_gl() -> None:
+    """The render stage needs offscreen OpenGL: checked (and MUJOCO_GL set, for the workers this process
+    starts) before anything runs."""
+    from combou_core.video import require_gl
+
+    require_gl()
 
 
 @contextlib.contextmanager
@@ -151,7 +161,7 @@ def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: b
         while changed:
             changed = False
             for calls in plans.values():
-                for c in calls["evaluate"].walk():
+                for c in plan_calls(calls):
                     if c.key not in keys and any(i.key in keys for _, i in c.inputs):
                         keys.add(c.key)
                         changed = True
@@ -188,7 +198,7 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
     futures: dict[str, Any] = {}
     calls_by_key: dict[str, StageCall] = {}
     for run, calls in plans.items():
-        for c in calls["evaluate"].walk():
+        for c in plan_calls(calls):
             if c.key in futures:
                 continue
             settings = {**base, "force": c.key in force_keys,
@@ -228,7 +238,7 @@ def _state_error(state) -> str:
 
 def _finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: tuple) -> RunOutcome:
     env, variant, seed = run
-    failed = [c for c in calls["evaluate"].walk() if not futures[c.key].state.is_completed()]
+    failed = [c for c in plan_calls(calls) if not futures[c.key].state.is_completed()]
     if failed:
         first = failed[0]
         err = f"{first.stage} {first.label}: {_state_error(futures[first.key].state)}"
@@ -256,6 +266,13 @@ def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple) ->
     tracker.log_metrics(run_id, final, step=last_epoch)
     for stage in ("train_combo", "train_dynamics", "train_reward"):
         tracker.set_tag(run_id, f"artifact.{stage}", calls[stage].key)
+    if "render" in calls:  # the videos of the final policy, under the names `combou render` gives them
+        rendered = store.get("render", calls["render"].key, verify=False)
+        assert rendered is not None
+        logged = {a.path for a in tracker.client.list_artifacts(run_id, "videos")}
+        for f in sorted(rendered.path.iterdir()):
+            if f.suffix in (".mp4", ".gif") and f"videos/{f.name}" not in logged:
+                tracker.log_artifact(run_id, f, "videos")
     if not tracker.client.list_artifacts(run_id, "models"):
         tracker.log_artifact(run_id, combo.file("policy.pt"), "models")
         for stage, fname in (("train_dynamics", "dynamics.pt"), ("train_reward", "reward.pt")):
@@ -298,9 +315,13 @@ def rerun_stages(cfg: PipelineConfig, envs: list[str], variants: list[str], seed
                 calls = plan_run(cfg, e, VARIANTS[v], s, store)
                 if stage in calls:
                     targets[calls[stage].key] = calls[stage]
+    if targets and stage == "render":
+        _require_gl()
     if not targets:
         from combou_core.errors import CombouError
 
+        if stage == "render":
+            raise CombouError("stage render is planned only with render.enabled: add --set render.enabled=true")
         raise CombouError(f"stage {stage} is not part of these runs (label_unlabeled runs for b2 and v3 only)")
     with _flow_api():
         results = stage_flow(calls=list(targets.values()), force_keys=sorted(targets), progress=progress)

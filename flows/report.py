@@ -10,7 +10,9 @@ COMBOU_HOME/reports/<name>/ (or `--out`), all logged to the grid's parent run:
 - `curves_<env>.png`: eval/normalized_score against epoch per variant (smoothed, ± std over seeds);
 - `q_<env>.png`: q/push_up per variant against ref/data_return (the labeled data's discounted
   Monte-Carlo return), the check that the critic is neither running away nor collapsing.
-`report.md` is kept as a copy of `table1.md` with the figures linked, for older links.
+`report.md` is kept as a copy of `table1.md` with the figures linked, for older links; it also shows
+each run's policy where the run has a GIF under its MLflow `videos/` (the grid's `render` stage, or
+`combou render`; the first by name), copied to `videos/<env>-<variant>-s<seed>.gif` beside it.
 
 The collapse rule (`collapse=CollapseRule(...)`, off by default) is the paper's treatment of Hopper:
 "we ignore the data points after the sudden decrease". Written out, for the envs it names: smooth a
@@ -305,7 +307,43 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
             _plot(recs, e, kind, png)
             pngs.append(png)
     full = md + "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in pngs) + "\n"
+    gifs = policy_gifs(tr, recs, out / "videos")
+    if gifs:
+        full += "\n" + policies_markdown(gifs, out) + "\n"
     (out / "report.md").write_text(full)
     for p in [out / "table1.md", out / "runs.csv", out / "report.md", *pngs]:
         tr.log_artifact(parent, p, "report")
+    for _, g in gifs:
+        tr.log_artifact(parent, g, "report/videos")
     return full, pngs
+
+
+def policy_gifs(tr: Tracker, recs: list[RunRecord], out: Path) -> list[tuple[RunRecord, Path]]:
+    """Each run's first GIF under its MLflow videos/, copied to `out/<env>-<variant>-s<seed>.gif`."""
+    import shutil
+    import tempfile
+
+    found = []
+    for r in recs:
+        names = sorted(a.path for a in tr.client.list_artifacts(r.run_id, "videos") if a.path.endswith(".gif"))
+        if not names:
+            continue
+        out.mkdir(parents=True, exist_ok=True)
+        dst = out / f"{r.env}-{r.variant}-s{r.seed}.gif"
+        with tempfile.TemporaryDirectory() as tmp:
+            shutil.copyfile(tr.client.download_artifacts(r.run_id, names[0], tmp), dst)
+        found.append((r, dst))
+    return found
+
+
+def policies_markdown(gifs: list[tuple[RunRecord, Path]], out: Path) -> str:
+    lines = ["## Policies", "",
+             "Each run's deterministic final policy: the first GIF logged under its MLflow `videos/` (the "
+             "grid's `render` stage shows the first episode(s) of the final evaluation). "
+             "`combou render RUN_ID` writes a full-size MP4 and logs it there too.", ""]
+    for e in sorted({r.env for r, _ in gifs}):
+        lines += [f"### {e}", "", "| run | policy |", "|---|---|"]
+        for r, g in (x for x in gifs if x[0].env == e):
+            lines.append(f"| {r.variant.upper()} seed {r.seed} | ![{g.stem}]({g.relative_to(out).as_posix()}) |")
+        lines.append("")
+    return "\n".join(lines)

@@ -168,6 +168,14 @@ class Tracker:
     def log_artifact(self, run_id: str, path: str | Path, artifact_path: Optional[str] = None) -> None:
         self.client.log_artifact(run_id, str(path), artifact_path)
 
+    @classmethod
+    def of_runs(cls, uri: Optional[str] = None) -> "Tracker":
+        """A tracker that logs to existing runs by id, whatever their experiment; it creates nothing."""
+        tr = cls.__new__(cls)
+        tr.uri, tr.experiment, tr.experiment_id = uri or tracking_uri(), None, None
+        tr.client = _client(tr.uri)
+        return tr
+
 
 class EpochLogger:
     """Buffers a stage's per-epoch metrics and logs them in batches (every `every` epochs or `seconds`)."""

@@ -58,6 +58,22 @@ class RunSettings(ConfigBase):
 
 
 @dataclass(frozen=True)
+class RenderSettings(ConfigBase):
+    enabled: bool = False
+    """Render each run's final policy: the `render` stage after train_combo writes an MP4 and a GIF of
+    the deterministic policy (logged to the run's MLflow artifacts under videos/, embedded in the
+    report). Needs offscreen OpenGL: MUJOCO_GL=egl (Debian/Ubuntu package libegl1, the default) or
+    osmesa (libosmesa6). Off in every profile: ~0.1-0.3 s a 480x480 frame in software, so a Hopper
+    episode that survives its 1000 steps takes minutes. The stage has its own key: switching it on or
+    off leaves every other stage's key, and so the cache, as it was."""
+    episodes: int = 1
+    """Episodes per video: the final evaluation's first episodes (the same seeds)."""
+
+    def __post_init__(self):
+        _positive(self, "episodes")
+
+
+@dataclass(frozen=True)
 class PipelineConfig(ConfigBase):
     profile: str = "custom"
     """Name of the profile this config came from (a tag on every run)."""
@@ -71,6 +87,8 @@ class PipelineConfig(ConfigBase):
     """COMBO actor-critic."""
     run: RunSettings = field(default_factory=RunSettings)
     """Device, threads, evaluation protocol."""
+    render: RenderSettings = field(default_factory=RenderSettings)
+    """Videos of each run's final policy (off by default)."""
     env_overrides: dict = field(default_factory=dict)
     """Per-env overrides, e.g. {"walker2d": {"combo.rollout.horizon": 1}} (OfflineRL-Kit's settings)."""
 

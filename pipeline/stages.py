@@ -2,7 +2,9 @@
 
     dataset (L source, U source) -> split -> train_dynamics ┐
                                            -> train_reward ─┼-> label_unlabeled -> train_combo -> evaluate
-                                                            └──────────────────────┘
+                                                            └──────────────────────┘           └-> render
+
+(`render`, videos of the final policy, is planned only with `render.enabled`.)
 
 A `StageCall` is one stage with its config and its input calls; its key (the artifact key) hashes the
 stage name and version, the config and the input keys, so a plan's keys are known before anything runs
@@ -46,7 +48,9 @@ from .store import Artifact, ArtifactStore, artifact_key, file_digest
 
 log = logging.getLogger("combou")
 
-STAGE_ORDER = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "evaluate")
+STAGE_ORDER = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "evaluate",
+               "render")
+FINAL_STAGES = ("evaluate", "render")  # the stages nothing reads: a run is done when they are
 
 
 @dataclass(frozen=True)
@@ -267,6 +271,17 @@ def compute_evaluate(call, inputs, out, ctx, scratch) -> dict:
     return metrics
 
 
+def compute_render(call, inputs, out, ctx, scratch) -> dict:
+    from combou_core.video import render_policy, video_name  # imageio, PIL, OpenGL: only when rendering
+
+    c = call.config
+    actor = load_policy(inputs["combo"].file("policy.pt"), c["env"])
+    stem = video_name(c["seed"], c["episodes"])
+    info = render_policy(actor, c["env"], c["episodes"], c["seed"], out / f"{stem}.mp4", out / f"{stem}.gif")
+    (out / "render.json").write_text(json.dumps(info, indent=2))
+    return {"render/frames": info["frames"], "render/return": float(np.mean(info["returns"]))}
+
+
 STAGES: dict[str, Stage] = {
     "dataset": Stage(1, compute_dataset),
     "split": Stage(1, compute_split),
@@ -275,6 +290,7 @@ STAGES: dict[str, Stage] = {
     "label_unlabeled": Stage(1, compute_label),
     "train_combo": Stage(1, compute_combo),
     "evaluate": Stage(1, compute_evaluate),
+    "render": Stage(1, compute_render),
 }
 
 
@@ -310,6 +326,11 @@ def dataset_call(source: str, env_id: str, n: int, seed: int, store: ArtifactSto
                      fixed_key=art.key)
 
 
+def final_eval_seed(run_seed: int) -> int:
+    """The seed of a run's final evaluation (its episode i: seed + i), apart from every training seed."""
+    return 1_000_000 + run_seed
+
+
 def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, store: ArtifactStore) -> dict[str, StageCall]:
     """Every stage call of one (env, variant, seed) run, by stage name."""
     env_id = resolve_env_id(env)
@@ -334,10 +355,20 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
         combo_inputs.append(("labels", labels))
     combo = StageCall("train_combo", {"combo": cfg.combo.to_dict(), "variant": variant.to_dict(), "env": env_id,
                                       "seed": seed}, tuple(combo_inputs), label=label)
-    ev = StageCall("evaluate", {"env": env_id, "episodes": cfg.run.final_eval_episodes, "seed": 1_000_000 + seed,
+    ev = StageCall("evaluate", {"env": env_id, "episodes": cfg.run.final_eval_episodes, "seed": final_eval_seed(seed),
                                 "final_window": cfg.run.final_window}, (("combo", combo),), label=label)
     calls.update({"train_combo": combo, "evaluate": ev})
+    if cfg.render.enabled:  # its own stage: evaluate's key (and every other) is the same either way
+        calls["render"] = StageCall("render", {"env": env_id, "episodes": cfg.render.episodes,
+                                               "seed": final_eval_seed(seed)}, (("combo", combo),), label=label)
     return calls
+
+
+def plan_calls(calls: dict[str, StageCall]) -> Iterator[StageCall]:
+    """Every stage call of one run's plan, inputs first (a call reached twice is yielded twice)."""
+    for stage in FINAL_STAGES:
+        if stage in calls:
+            yield from calls[stage].walk()
 
 
 # --- running -------------------------------------------------------------------------------------
