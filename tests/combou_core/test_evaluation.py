@@ -69,3 +69,20 @@ def test_discounted_returns_by_episode_with_the_tail_of_a_cut_estimated():
     assert out[3:5] == pytest.approx([2 + g * 2 + g * g * 4, 2 + g * 4])
     assert out[5] == pytest.approx(3 + g * 6)
     assert discounted_returns(np.array([]), np.array([], bool), np.array([], bool), g).shape == (0,)
+
+
+def test_rendered_evaluation_hands_out_each_episodes_frames_and_scores_the_same():
+    from combou_core.video import GLUnavailable, require_gl
+
+    try:
+        require_gl()
+    except GLUnavailable as e:
+        pytest.skip(str(e))
+    policy = FixedPolicy(lambda o: torch.full((o.shape[0], 1), 3.0))  # both envs fall within a few steps
+    frames: dict[int, list] = {0: [], 1: []}
+    out = evaluate(policy, PENDULUM, episodes=2, seed=4, on_frame=lambda i, f: frames[i].append(f))
+    assert out == evaluate(policy, PENDULUM, episodes=2, seed=4)  # rendering changes no episode
+    # One frame after the reset and one per step of each env's first episode, none after it ends.
+    assert len(frames[0]) + len(frames[1]) == 2 * out["eval/length"] + 2 and min(map(len, frames.values())) >= 2
+    assert {f.shape for fs in frames.values() for f in fs} == {(480, 480, 3)}
+    assert len({f.tobytes() for f in frames[0]}) > 1  # the pendulum moves
