@@ -76,6 +76,16 @@ def _check_counts(args) -> None:
         raise CombouError(f"--seed must be >= 0, got {args.seed}")
 
 
+def _check_writable(directory: Path) -> None:
+    import os
+
+    probe = directory.resolve()
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK):
+        raise CombouError(f"cannot write the video to {directory}: {probe} is not a writable directory")
+
+
 # --- the commands ----------------------------------------------------------------------------------
 def cmd_render(args) -> int:
     from combou_core.video import GIF_WIDTH, render_policy, require_gl, video_name
@@ -94,6 +104,7 @@ def cmd_render(args) -> int:
         slug = ref.label.replace("/", "-") + (f"-{ref.run_id[:8]}" if ref.run_id else "")
         mp4 = Path(args.out) if args.out else combou_home() / "videos" / slug / f"{stem}.mp4"
         gif = mp4.with_suffix(".gif")
+        _check_writable(mp4.parent)
         info = render_policy(load_policy(ref.policy, ref.env_id), ref.env_id, args.episodes, seed, mp4, gif)
         if ref.run_id:
             tracker = Tracker.of_runs()

@@ -63,8 +63,8 @@ class RenderSettings(ConfigBase):
     """Render each run's final policy: the `render` stage after train_combo writes an MP4 and a GIF of
     the deterministic policy (logged to the run's MLflow artifacts under videos/, embedded in the
     report). Needs offscreen OpenGL: MUJOCO_GL=egl (Debian/Ubuntu package libegl1, the default) or
-    osmesa (libosmesa6). Off in every profile: ~0.1-0.3 s a 480x480 frame in software, so a Hopper
-    episode that survives its 1000 steps takes minutes. The stage has its own key: switching it on or
+    osmesa (libosmesa6). Off in every profile: 0.1-0.6 s a 480x480 frame in software on a busy 2-core
+    CPU (bench/render.py), so a Hopper episode that survives its 1000 steps takes minutes. The stage has its own key: switching it on or
     off leaves every other stage's key, and so the cache, as it was."""
     episodes: int = 1
     """Episodes per video: the final evaluation's first episodes (the same seeds)."""

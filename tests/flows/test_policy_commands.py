@@ -174,6 +174,7 @@ def _bad_cases(run):
         (["render", rid, "--episodes", "-2"], "--episodes must be >= 1, got -2"),
         (["evaluate", rid, "--seed", "-1"], "--seed must be >= 0"),
         (["render", rid, "--out", "clip.avi"], "--out must name an .mp4 file"),
+        (["render", rid, "--out", f"{run['policy']}/v.mp4"], "is not a writable directory"),
         (["evaluate", run["parent"]], "is a grid's parent run"),
     ]
 
