@@ -14,7 +14,10 @@ rollout per 1000 steps included), its dynamics ~45 ms per minibatch (the default
 ~2-5 s per 1000 steps; a 1.01M-row UDS dataset takes ~1.5 GB in d3rlpy's worker.
 
 Runs in the project's venv. Subcommands:
-  bc       behaviour cloning on L: the project's `TanhGaussianActor` (--hidden, default 256 256), loss
+  bc       behaviour cloning on L (the pipeline's `bc` variant, `combou grid --variants bc`, trains
+           the same actor with the same loss, `combou_core.bc.bc_loss`, at the profile's budget; this
+           subcommand stays for the rows of results/crosscheck.csv): the project's `TanhGaussianActor`
+           (--hidden, default 256 256), loss
            MSE between its deterministic action tanh(mu)*scale+bias and L's action (--loss mse,
            default) or the negative log-likelihood of L's action under the tanh-squashed Gaussian
            (--loss nll), Adam lr 1e-3, batch 256, --steps minibatches (default 20000). The loss is
@@ -151,23 +154,11 @@ def run_eval(policy, env_id: str, episodes: int, seed: int) -> tuple[dict, float
 
 # --- behaviour cloning ------------------------------------------------------------------------------
 def bc_loss_fn(actor, kind: str):
-    import torch
+    """The pipeline's BC loss (`combou_core.bc.bc_loss`, variant `bc`), so this cross-check and the
+    `bc` rows of a grid clone with the same objective."""
+    from combou_core.bc import bc_loss
 
-    scale, bias = actor.action_scale, actor.action_bias
-    eps = 1e-6
-
-    def mse(obs, act):
-        mean, _ = actor.dist(obs)  # actor.act() is no_grad: take the deterministic action from dist()
-        return (torch.tanh(mean) * scale + bias - act).square().mean()
-
-    def nll(obs, act):
-        mean, log_std = actor.dist(obs)
-        y = ((act - bias) / scale).clamp(-1 + eps, 1 - eps)
-        u = torch.atanh(y)
-        logp = torch.distributions.Normal(mean, log_std.exp()).log_prob(u) - torch.log1p(-y.square()) - torch.log(scale)
-        return -logp.sum(-1).mean()
-
-    return {"mse": mse, "nll": nll}[kind]
+    return lambda obs, act: bc_loss(actor, obs, act, kind)
 
 
 def run_bc(split_dir: Path, env: str, seed: int, args) -> dict:

@@ -9,7 +9,9 @@ critics go through the critic ensemble in one forward pass, together with the TD
 actions are detached (the conservative term trains the critics only).
 
 Which data feeds the TD batch, the push-down and push-up sets, and the rollout starts is the variant's
-routing (`variants.py`): the trainer only reads the table. `ComboConfig.push_down_states` = "batch"
+routing (`variants.py`): the trainer only reads the table. A variant with no model share in its batch
+is model-free CQL (no dynamics or reward model, no rollouts, no model buffer); one with
+`u_filter = "cds"` passes each batch's U rows through Conservative Data Sharing first (`cds.py`). `ComboConfig.push_down_states` = "batch"
 (the default, OfflineRL-Kit's `rho_s = "mix"`) widens the push-down set to every state of the batch.
 """
 
@@ -27,24 +29,26 @@ import torch
 from .allocator import keep_freed_memory
 from .buffers import TransitionBuffer
 from .checkpoint import DivergenceError, atomic_save, check_finite, rng_state, safe_load, set_rng_state
-from .config import ComboConfig, ConfigError
+from .cds import UnlabeledFilter
+from .config import CDSConfig, ComboConfig, ConfigError
 from .errors import CombouError
 from .dynamics import ProbabilisticEnsemble
 from .envs import TerminationFn
 from .evaluation import evaluate
 from .rollout import rollout
-from .sac import SAC, Batch, ExtraCriticTerm, PolicyOnBatch
+from .sac import SAC, Batch, ExtraCriticTerm, PolicyOnBatch, batch_mean
 from .variants import VariantSpec
 
 
 @dataclass
 class ComboData:
-    """Everything COMBO trains from. `unlabeled` carries the rewards the variant assigns to U."""
+    """Everything COMBO trains from. `unlabeled` carries the rewards the variant assigns to U. The
+    dynamics and reward models may be None for a variant with no model share (model-free CQL)."""
 
     labeled: TransitionBuffer
     unlabeled: Optional[TransitionBuffer]
-    dynamics: ProbabilisticEnsemble
-    reward_model: ProbabilisticEnsemble
+    dynamics: Optional[ProbabilisticEnsemble]
+    reward_model: Optional[ProbabilisticEnsemble]
     terminated: TerminationFn
     action_low: tuple[float, ...]
     action_high: tuple[float, ...]
@@ -63,9 +67,10 @@ class ComboTrainer:
     def __init__(self, data: ComboData, cfg: ComboConfig, variant: VariantSpec, env_id: Optional[str],
                  seed: int = 0, device: str | torch.device = "cpu", checkpoint: Optional[str | Path] = None,
                  eval_refs: Optional[tuple[float, float]] = None,
-                 reference_metrics: Optional[dict[str, float]] = None):
+                 reference_metrics: Optional[dict[str, float]] = None, cds: Optional[CDSConfig] = None):
         """`reference_metrics`: constants logged with every epoch (e.g. `ref/data_return`, the data's
-        Monte-Carlo discounted return, to read `q/push_up` against)."""
+        Monte-Carlo discounted return, to read `q/push_up` against). `cds`: the filter's settings for a
+        variant with `u_filter = "cds"` (default `CDSConfig()`); refused for any other variant."""
         self.data, self.cfg, self.variant, self.env_id, self.seed = data, cfg, variant, env_id, seed
         self.eval_refs = eval_refs
         self.reference_metrics = dict(reference_metrics or {})
@@ -76,15 +81,28 @@ class ComboTrainer:
         if "U" in variant.batch_fractions or "U" in variant.rollout_starts:
             if data.unlabeled is None:
                 raise CombouError(f"variant {variant.name} needs unlabeled data (U), but none was given")
+        if variant.learner != "combo":
+            raise CombouError(f"variant {variant.name} is learned by {variant.learner}, not COMBO (bc.BCTrainer)")
+        self.uses_model = variant.uses_model
+        if self.uses_model and (data.dynamics is None or data.reward_model is None):
+            raise CombouError(f"variant {variant.name} rolls out a model, but no dynamics or reward model was given")
+        if cds is not None and variant.u_filter != "cds":
+            raise ConfigError(f"variant {variant.name}: a CDS config was given, but the variant's u_filter is "
+                              f"{variant.u_filter!r}")
+        self.u_filter = UnlabeledFilter(cds or CDSConfig()) if variant.u_filter == "cds" else None
         torch.manual_seed(seed)
         self.agent = SAC(L.obs_dim, L.act_dim, data.action_low, data.action_high, cfg.sac, self.device)
         self.counts = batch_counts(variant.batch_fractions, cfg.sac.batch_size)
+        # Rows drawn per source: the batch's counts, U oversampled when the filter keeps the top rows.
+        self.draws = self.u_filter.draws(self.counts) if self.u_filter else self.counts
         # The batch's sources whose states are pushed down (ComboConfig.push_down_states).
         self.push_down = tuple(self.counts) if cfg.push_down_states == "batch" else variant.push_down
         r = cfg.rollout
-        self.model_buffer = TransitionBuffer(r.start_states * r.horizon * r.retain, L.obs_dim, L.act_dim, self.device)
-        starts = [data.labeled if s == "L" else data.unlabeled for s in variant.rollout_starts]
-        self.start_obs = torch.cat([b.obs[: b.size] for b in starts])  # type: ignore[union-attr]
+        self.model_buffer: Optional[TransitionBuffer] = None
+        if self.uses_model:
+            self.model_buffer = TransitionBuffer(r.start_states * r.horizon * r.retain, L.obs_dim, L.act_dim, self.device)
+            starts = [data.labeled if s == "L" else data.unlabeled for s in variant.rollout_starts]
+            self.start_obs = torch.cat([b.obs[: b.size] for b in starts])  # type: ignore[union-attr]
         self.sched = (torch.optim.lr_scheduler.CosineAnnealingLR(self.agent.actor_opt, cfg.epochs)
                       if cfg.actor_lr_cosine else None)
         self.low = torch.tensor(data.action_low, device=self.device)
@@ -105,20 +123,22 @@ class ComboTrainer:
 
     # --- the batch and the conservative term ------------------------------------------------------
     def sample_batch(self) -> tuple[Batch, dict[str, slice]]:
-        """A critic minibatch assembled source by source, and each source's row slice in it."""
+        """A critic minibatch assembled source by source, and each source's row slice in it (before the
+        CDS filter, U's slice holds `draws["U"]` rows)."""
         parts, slices, start = [], {}, 0
         buffers = {"L": self.data.labeled, "U": self.data.unlabeled, "model": self.model_buffer}
-        for src, n in self.counts.items():
+        for src, n in self.draws.items():
             parts.append(buffers[src].sample(n))  # type: ignore[union-attr]
             slices[src] = slice(start, start + n)
             start += n
         return Batch(*(torch.cat(p) for p in zip(*parts))), slices
 
-    def conservative_term(self, batch: Batch, slices: dict[str, slice],
-                          pi: Optional[PolicyOnBatch] = None) -> ExtraCriticTerm:
+    def conservative_term(self, batch: Batch, slices: dict[str, slice], pi: Optional[PolicyOnBatch] = None,
+                          weights: Optional[torch.Tensor] = None) -> ExtraCriticTerm:
         """The conservative term: its 3R sampled actions per push-down state (detached), to go through
         the critics with the batch, and its loss on their Q values. `pi`: the step's actor outputs at
-        the batch's states (`SAC.update` passes them); without it the actor runs here."""
+        the batch's states (`SAC.update` passes them); without it the actor runs here. `weights` (B,):
+        the rows' CDS weights; the push-down and push-up means are then weighted means."""
         cfg, v = self.cfg, self.variant
         R = cfg.num_repeat
         rows = lambda x: torch.cat([x[slices[s]] for s in self.push_down])  # noqa: E731
@@ -136,23 +156,28 @@ class ComboTrainer:
             all_act = torch.cat([rand, acts])  # [uniform | π(s) | π(s')], each n·R rows
             correction = torch.cat([self.log_uniform_density.expand(n * R), logps])
 
+        down_w = up_w = None
+        if weights is not None:
+            down_w, up_w = rows(weights), torch.cat([weights[slices[s]] for s in v.push_up])
+
         def loss(q: torch.Tensor, q_all: torch.Tensor):
             E = q_all.shape[0]  # q_all: (E, 3·n·R)
             values = (q_all - correction).view(E, 3, n, R).permute(0, 2, 1, 3).reshape(E, n, 3 * R)
             assert values.shape == (E, n, 3 * R), values.shape  # the logsumexp runs over 3R values per state
             t = cfg.temperature
-            push_down = (t * torch.logsumexp(values / t, dim=-1)).mean(-1)  # (E,)
-            push_up = torch.cat([q[:, slices[s]] for s in v.push_up], dim=1).mean(-1)  # (E,)
+            push_down = batch_mean(t * torch.logsumexp(values / t, dim=-1), down_w)  # (E,)
+            push_up = batch_mean(torch.cat([q[:, slices[s]] for s in v.push_up], dim=1), up_w)  # (E,)
             total = cfg.cql_weight * (push_down - push_up).sum()
             return total, {"loss/conservative": total.detach(), "q/ood": q_all.detach().mean(),
                            "q/push_down": push_down.detach().mean(), "q/push_up": push_up.detach().mean()}
 
         return ExtraCriticTerm(obs_rep.repeat(3, 1), all_act, loss)
 
-    def conservative_loss(self, batch: Batch, slices: dict[str, slice], q: torch.Tensor):
+    def conservative_loss(self, batch: Batch, slices: dict[str, slice], q: torch.Tensor,
+                          weights: Optional[torch.Tensor] = None):
         """The conservative term alone, given the batch's Q(s, a): (loss, metrics). Training runs the
         term's rows in the batch's critic pass instead (`conservative_term`)."""
-        term = self.conservative_term(batch, slices)
+        term = self.conservative_term(batch, slices, weights=weights)
         return term.loss(q, self.agent.critic(term.obs, term.act))
 
     def train_step(self) -> dict[str, torch.Tensor]:
@@ -162,7 +187,11 @@ class ComboTrainer:
 
     def _eager_step(self) -> dict[str, torch.Tensor]:
         batch, slices = self.sample_batch()
-        return self.agent.update(batch, lambda pi: self.conservative_term(batch, slices, pi))
+        if self.u_filter is None:
+            return self.agent.update(batch, lambda pi: self.conservative_term(batch, slices, pi))
+        batch, slices, weights, info = self.u_filter(self.agent.critic, batch, slices, self.counts["U"])
+        out = self.agent.update(batch, lambda pi: self.conservative_term(batch, slices, pi, weights), weights)
+        return {**out, **info}
 
     def _graph_key(self) -> tuple[int, ...]:
         # The buffer sizes are the bounds of the index draws, baked into a captured graph.
@@ -170,6 +199,7 @@ class ComboTrainer:
         return tuple(bufs[s].size for s in self.counts)  # type: ignore[union-attr]
 
     def do_rollout(self) -> dict[str, float]:
+        assert self.model_buffer is not None and self.data.dynamics is not None and self.data.reward_model is not None
         r = self.cfg.rollout
         idx = torch.randint(self.start_obs.shape[0], (r.start_states,), device=self.device)
         out, stats = rollout(self.start_obs[idx], self.agent.actor, self.data.dynamics, self.data.reward_model,
@@ -181,7 +211,8 @@ class ComboTrainer:
     def _save(self) -> None:
         assert self.checkpoint is not None
         atomic_save({"agent": self.agent.state_dict(), "optim": self.agent.optim_state(),
-                     "sched": self.sched.state_dict() if self.sched else {}, "model_buffer": self.model_buffer.state_dict(),
+                     "sched": self.sched.state_dict() if self.sched else {},
+                     "model_buffer": self.model_buffer.state_dict() if self.model_buffer else {},
                      "epoch": self.epoch, "step": self.step, "rng": rng_state(),
                      "history": json.dumps(self.history)}, self.checkpoint)
 
@@ -190,7 +221,8 @@ class ComboTrainer:
         self.agent.load_optim_state(st["optim"])
         if self.sched:
             self.sched.load_state_dict(st["sched"])
-        self.model_buffer.load_state_dict(st["model_buffer"])
+        if self.model_buffer is not None:
+            self.model_buffer.load_state_dict(st["model_buffer"])
         self.epoch, self.step = int(st["epoch"]), int(st["step"])
         self.history = json.loads(st["history"])
         set_rng_state(st["rng"])
@@ -206,7 +238,7 @@ class ComboTrainer:
             acc: dict[str, torch.Tensor] = {}
             roll: dict[str, float] = {}
             for _ in range(cfg.steps_per_epoch):
-                if self.step % every == 0:
+                if self.uses_model and self.step % every == 0:
                     roll = self.do_rollout()
                 for k, val in self.train_step().items():
                     acc[k] = acc[k] + val if k in acc else val

@@ -241,6 +241,80 @@ class ComboConfig(ConfigBase):
                  f"must be true or false, got {self.cuda_graphs!r}")
 
 
+CDS_RULES = ("percentile", "top_fraction")  # CDSConfig.rule
+CDS_WEIGHTS = ("hard", "soft")  # CDSConfig.weights
+
+
+@dataclass(frozen=True)
+class CDSConfig(ConfigBase):
+    """Conservative Data Sharing: which of U's rows enter a critic batch (variants with u_filter = cds;
+    the rule is written out in `cds.py`)."""
+
+    rule: str = "percentile"
+    """"percentile" (the CDS paper's rule): a U row is kept where the critic's Q at it is at least the
+    `percentile`-th percentile of the critic's Q at the batch's L rows. "top_fraction" (the public
+    UTDS code): `oversample` times the batch's U rows are drawn from U and the 1/`oversample` of them
+    with the highest Q are kept (with oversample 10, the top 10%), so the batch keeps its U share."""
+    percentile: float = 50.0
+    """The percentile (0-100) of Q on L's rows that a U row must reach (rule "percentile"). The papers
+    treat it as a hyperparameter; 50 (L's median) is our default."""
+    weights: str = "hard"
+    """"hard": a U row's weight is 1 if it passes, else 0. "soft" (rule "percentile" only; ours, not
+    the papers'): σ((Q − threshold) / (soft_scale · std of Q on L's rows)), a smooth version of the
+    same cut. The weights scale the row's TD error, its push-down and push-up terms and its actor
+    and α losses; every mean over the batch is then a weighted mean."""
+    soft_scale: float = 1.0
+    """Width of the soft cut, in standard deviations of Q on the batch's L rows (weights "soft")."""
+    oversample: int = 10
+    """Candidates drawn from U per U row of the batch (rule "top_fraction")."""
+
+    def __post_init__(self):
+        _require(self.rule in CDS_RULES, "CDSConfig.rule", f"must be one of {list(CDS_RULES)}, got {self.rule!r}")
+        _require(self.weights in CDS_WEIGHTS, "CDSConfig.weights",
+                 f"must be one of {list(CDS_WEIGHTS)}, got {self.weights!r}")
+        _require(isinstance(self.percentile, (int, float)) and not isinstance(self.percentile, bool)
+                 and 0 <= self.percentile <= 100, "CDSConfig.percentile", f"must be in [0, 100], got {self.percentile!r}")
+        _positive(self, "soft_scale", "oversample")
+        _require(isinstance(self.oversample, int), "CDSConfig.oversample", f"must be an integer, got {self.oversample!r}")
+        _require(not (self.weights == "soft" and self.rule != "percentile"), "CDSConfig.weights",
+                 f"soft weights need rule = percentile (top_fraction keeps a fixed number of rows), got rule {self.rule!r}")
+
+
+BC_LOSSES = ("nll", "mse")  # BCConfig.loss
+
+
+@dataclass(frozen=True)
+class BCConfig(ConfigBase):
+    """Behaviour cloning: the tanh-Gaussian actor fit to the labeled data's actions."""
+
+    loss: str = "nll"
+    """"nll": maximum likelihood, −log π(a|s) of the data's action under the tanh-squashed Gaussian.
+    "mse": squared error between the deterministic action scale·tanh(μ(s)) + bias and the data's."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    actor_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of the actor."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    epochs: int = 1000
+    """Training epochs."""
+    steps_per_epoch: int = 1000
+    """Gradient steps per epoch."""
+    eval_episodes: int = 10
+    """Evaluation episodes after each evaluated epoch (0 disables evaluation)."""
+    eval_every: int = 1
+    """Evaluate every this many epochs (and always after the last)."""
+    checkpoint_every: int = 10
+    """Epochs between checkpoints (when a checkpoint path is given)."""
+
+    def __post_init__(self):
+        _require(self.loss in BC_LOSSES, "BCConfig.loss", f"must be one of {list(BC_LOSSES)}, got {self.loss!r}")
+        _positive(self, "lr", "batch_size", "epochs", "steps_per_epoch", "eval_every", "checkpoint_every")
+        _non_negative(self, "eval_episodes")
+        _require(len(self.actor_hidden) > 0 and all(isinstance(h, int) and h > 0 for h in self.actor_hidden),
+                 "BCConfig.actor_hidden", f"must be a non-empty list of positive ints, got {self.actor_hidden!r}")
+
+
 @dataclass(frozen=True)
 class OnlineSACConfig(ConfigBase):
     """Online SAC, used to train the expert policies that produce labeled data."""

@@ -248,12 +248,24 @@ class TanhGaussianActor(nn.Module):
             mean, log_std = mean.repeat_interleave(repeat, 0), log_std.repeat_interleave(repeat, 0)
         noise = torch.randn_like(mean)
         u = mean + log_std.exp() * noise
+        return torch.tanh(u) * self.action_scale + self.action_bias, self._log_density(u, log_std, noise)
+
+    def log_prob(self, mean: torch.Tensor, log_std: torch.Tensor, action: torch.Tensor,
+                 eps: float = 1e-6) -> torch.Tensor:
+        """log π(a|s) of given actions (B, act_dim) under `dist`'s output, shape (B,): the density
+        `sample` reports for its own draws. Actions on the box's edge are moved in by `eps` (in tanh
+        units), where atanh is finite."""
+        y = ((action - self.action_bias) / self.action_scale).clamp(-1 + eps, 1 - eps)
+        u = torch.atanh(y)
+        return self._log_density(u, log_std, (u - mean) / log_std.exp())
+
+    def _log_density(self, u: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         # log N(u; μ, σ) − log|d tanh(u)/du| − log scale, summed over dims, with the Gaussian's and the
         # tanh Jacobian's constants (−½log 2π and −2 log 2 per dim) taken out of the per-element sum:
         # log(1 − tanh²u) = 2(log 2 − u − softplus(−2u)), the numerically stable form.
         per_dim = 2 * (u + F.softplus(-2 * u)) - log_std - 0.5 * noise.square()
         const = self.act_dim * (0.5 * math.log(2 * math.pi) + 2 * math.log(2)) + torch.log(self.action_scale).sum()
-        return torch.tanh(u) * self.action_scale + self.action_bias, per_dim.sum(-1) - const
+        return per_dim.sum(-1) - const
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:

@@ -44,6 +44,13 @@ class ExtraCriticTerm(NamedTuple):
     loss: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, dict[str, torch.Tensor]]]
 
 
+def batch_mean(x: torch.Tensor, weights: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Mean over the last (batch) dimension; with `weights`, the weighted mean."""
+    if weights is None:
+        return x.mean(-1)
+    return (x * weights).sum(-1) / weights.sum().clamp_min(1e-8)
+
+
 class SAC(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, action_low: Sequence[float], action_high: Sequence[float],
                  cfg: SACConfig, device: str | torch.device = "cpu"):
@@ -75,10 +82,12 @@ class SAC(nn.Module):
                 q_next = q_next - self.alpha * next_logp
             return batch.rew + self.cfg.gamma * (1.0 - batch.done) * q_next
 
-    def update(self, batch: Batch,
-               extra: Optional[Callable[[PolicyOnBatch], ExtraCriticTerm]] = None) -> dict[str, torch.Tensor]:
+    def update(self, batch: Batch, extra: Optional[Callable[[PolicyOnBatch], ExtraCriticTerm]] = None,
+               weights: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
         """One gradient step on critics, actor and alpha. `extra` builds a term added to the critic
-        loss from the step's `PolicyOnBatch`. Returns detached metric tensors."""
+        loss from the step's `PolicyOnBatch`. `weights` (B,): per-row weights (Conservative Data
+        Sharing's), making every mean over the batch a weighted mean; None is the plain mean.
+        Returns detached metric tensors."""
         with torch.no_grad():
             next_dist = self.actor.dist(batch.next_obs)
         pi = PolicyOnBatch(self.actor.dist(batch.obs), next_dist)
@@ -90,7 +99,7 @@ class SAC(nn.Module):
             q, q_rows = q_all[:, : batch.obs.shape[0]], q_all[:, batch.obs.shape[0]:]
         else:
             q = self.critic(batch.obs, batch.act)  # (E, B)
-        td_loss = (q - target.unsqueeze(0)).pow(2).mean(1).sum()
+        td_loss = batch_mean((q - target.unsqueeze(0)).pow(2), weights).sum()
         critic_loss = td_loss
         metrics: dict[str, torch.Tensor] = {}
         if term is not None:
@@ -106,7 +115,7 @@ class SAC(nn.Module):
         # gradients from being computed at all.
         act_pi, logp = self.actor.sample(*pi.obs)
         q_pi = self.critic(batch.obs, act_pi, frozen=True).min(0).values
-        actor_loss = (self.alpha * logp - q_pi).mean()
+        actor_loss = batch_mean(self.alpha * logp - q_pi, weights)
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward(inputs=list(self.actor.parameters()))
         self.actor_opt.step()
@@ -114,7 +123,7 @@ class SAC(nn.Module):
         if self.cfg.auto_alpha:
             # The loss −log α·(log π + H̄), averaged, has gradient −mean(log π + H̄) in log α: set it
             # directly rather than run an autograd pass for one scalar.
-            self.log_alpha.grad = -(logp.detach() + self.target_entropy).mean()
+            self.log_alpha.grad = -batch_mean(logp.detach() + self.target_entropy, weights)
             self.alpha_opt.step()
 
         soft_update(self.critic_target, self.critic, self.cfg.tau)

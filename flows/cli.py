@@ -14,23 +14,21 @@ from . import configure_environment
 configure_environment()
 
 from combou_core.errors import CombouError  # noqa: E402
-from combou_core.variants import VARIANTS  # noqa: E402
+from combou_core.variants import VARIANT_GROUPS, VARIANTS, resolve_variants  # noqa: E402
 
 from . import lifecycle  # noqa: E402
 from .servers import ServerError  # noqa: E402
 
-STAGE_NAMES = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "evaluate")
+STAGE_NAMES = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "train_bc",
+               "evaluate")
+VARIANTS_HELP = (" | ".join(VARIANTS) + " | groups: " +
+                 "; ".join(f"{g} = {' '.join(v)}" for g, v in VARIANT_GROUPS.items()))
 
 
 def _variants(names: list[str]) -> list[str]:
-    if names == ["all"] or "all" in names:
-        return list(VARIANTS)
-    out = []
-    for n in names:
-        if n.lower() not in VARIANTS:
-            raise CombouError(f"unknown variant {n!r}: choose from {', '.join(VARIANTS)} or all")
-        out.append(n.lower())
-    return out
+    """Names and groups: `all` is the paper's five variants (as it always was), `baselines` the
+    comparisons (CQL, CQL+UDS, CDS+UDS, COMBO+CDS, BC); `all baselines` is both."""
+    return resolve_variants(names)
 
 
 def _envs(names: list[str]) -> list[str]:
@@ -166,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     g = sub.add_parser("grid", help="a variant x env x seed grid")
     g.add_argument("--envs", nargs="+", default=["hopper"])
-    g.add_argument("--variants", nargs="+", default=["all"])
+    g.add_argument("--variants", nargs="+", default=["all"], help=VARIANTS_HELP)
     g.add_argument("--seeds", nargs="+", type=int, default=[0])
     g.add_argument("--name", default="combou", help="MLflow experiment (grid name)")
     _add_config_args(g)

@@ -26,9 +26,9 @@ from prefect import flow, task  # noqa: E402
 from prefect.cache_policies import CacheKeyFnPolicy  # noqa: E402
 
 from combou_core.envs import short_name  # noqa: E402
-from combou_core.variants import VARIANTS, VariantSpec  # noqa: E402
+from combou_core.variants import PAPER_VARIANTS, VARIANTS, VariantSpec  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
-from pipeline.stages import StageCall, StageContext, plan_run, run_stage  # noqa: E402
+from pipeline.stages import POLICY_STAGES, StageCall, StageContext, plan_run, policy_call, run_stage  # noqa: E402
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 
 from . import lifecycle  # noqa: E402
@@ -182,8 +182,10 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
         params = {**flatten(cfg.for_env(env).to_dict()), **{f"variant.{k}": v for k, v in spec.to_dict().items()},
                   "env": env, "seed": seed}
         children[(env, variant, seed)] = tracker.child(
-            parent, f"{short_name(env)}-{variant}-s{seed}", calls["train_combo"].key, params,
-            {"env": short_name(env), "variant": variant, "seed": str(seed), "profile": cfg.profile, "grid": name})
+            parent, f"{short_name(env)}-{variant}-s{seed}", policy_call(calls).key, params,
+            {"env": short_name(env), "variant": variant, "seed": str(seed), "profile": cfg.profile, "grid": name,
+             "learner": spec.learner, "model_based": str(spec.uses_model).lower(),
+             "family": "paper" if variant in PAPER_VARIANTS else "baseline"})
 
     futures: dict[str, Any] = {}
     calls_by_key: dict[str, StageCall] = {}
@@ -192,7 +194,7 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
             if c.key in futures:
                 continue
             settings = {**base, "force": c.key in force_keys,
-                        "run_id": children[run] if c.stage == "train_combo" else None}
+                        "run_id": children[run] if c.stage in POLICY_STAGES else None}
             futures[c.key] = _task_for(c, home).submit(c, settings, wait_for=[futures[i.key] for _, i in c.inputs])
             calls_by_key[c.key] = c
 
@@ -242,26 +244,29 @@ def _finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: 
 def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple) -> RunOutcome:
     env, variant, seed = run
     store = ArtifactStore()
-    combo = store.get("train_combo", calls["train_combo"].key, verify=False)
+    pol = policy_call(calls)
+    policy = store.get(pol.stage, pol.key, verify=False)
     ev = store.get("evaluate", calls["evaluate"].key, verify=False)
-    assert combo is not None and ev is not None
-    for stage, marker in (("train_dynamics", "dynamics/epoch"), ("train_reward", "reward/epoch")):
+    assert policy is not None and ev is not None
+    models = [s for s in ("train_dynamics", "train_reward") if s in calls]  # none for CQL and BC
+    for stage in models:
         art = store.get(stage, calls[stage].key, verify=False)
         if art is not None and art.file("history.json").exists():
-            tracker.log_history(run_id, json.loads(art.file("history.json").read_text()), marker=marker)
-    history = json.loads(combo.file("history.json").read_text())
+            tracker.log_history(run_id, json.loads(art.file("history.json").read_text()),
+                                marker=f"{stage.removeprefix('train_')}/epoch")
+    history = json.loads(policy.file("history.json").read_text())
     tracker.log_history(run_id, history)
     final = json.loads(ev.file("eval.json").read_text())
     last_epoch = int(history[-1]["epoch"]) if history else 0
     tracker.log_metrics(run_id, final, step=last_epoch)
-    for stage in ("train_combo", "train_dynamics", "train_reward"):
+    for stage in (pol.stage, *models):
         tracker.set_tag(run_id, f"artifact.{stage}", calls[stage].key)
     if not tracker.client.list_artifacts(run_id, "models"):
-        tracker.log_artifact(run_id, combo.file("policy.pt"), "models")
-        for stage, fname in (("train_dynamics", "dynamics.pt"), ("train_reward", "reward.pt")):
+        tracker.log_artifact(run_id, policy.file("policy.pt"), "models")
+        for stage in models:
             art = store.get(stage, calls[stage].key, verify=False)
             if art is not None:
-                tracker.log_artifact(run_id, art.file(fname), "models")
+                tracker.log_artifact(run_id, art.file(f"{stage.removeprefix('train_')}.pt"), "models")
     tracker.finish(run_id, "FINISHED")
     return RunOutcome(env, variant, seed, run_id, "FINISHED", final)
 
@@ -301,7 +306,8 @@ def rerun_stages(cfg: PipelineConfig, envs: list[str], variants: list[str], seed
     if not targets:
         from combou_core.errors import CombouError
 
-        raise CombouError(f"stage {stage} is not part of these runs (label_unlabeled runs for b2 and v3 only)")
+        raise CombouError(f"stage {stage} is not part of these runs (label_unlabeled runs for b2 and v3 only; "
+                          f"train_dynamics and train_reward not for cql, cql_uds, cds_uds, bc; train_bc for bc only)")
     with _flow_api():
         results = stage_flow(calls=list(targets.values()), force_keys=sorted(targets), progress=progress)
     return [r for r in results if r["key"] in targets]

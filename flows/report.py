@@ -39,19 +39,23 @@ from pipeline.store import combou_home
 
 from .tracking import Tracker, tracking_uri
 
-# The paper's Table 1 (D4RL normalized score, mean ± std).
+# The paper's Table 1 (D4RL normalized score, mean ± std; std None where the paper gives none).
 PAPER = {
     ("walker2d", "b1"): (82.4, 10.2), ("hopper", "b1"): (39.9, 16.7),
     ("walker2d", "b2"): (-0.2, 0.0), ("hopper", "b2"): (29.7, 10.0),
     ("walker2d", "v1"): (100.8, 9.9), ("hopper", "v1"): (55.4, 9.3),
     ("walker2d", "v2"): (108.5, 1.6), ("hopper", "v2"): (66.5, 16.0),
     ("walker2d", "v3"): (106.1, 5.4), ("hopper", "v3"): (95.2, 8.4),
+    # Quoted in the paper's text from Yu et al. 2022 ("How to Leverage Unlabeled Data in Offline RL"),
+    # with the same 10k expert + 1M random transitions; no std given.
+    ("hopper", "cql_uds"): (81.5, None),
 }
+PAPER_NOTES = {("hopper", "cql_uds"): "CQL+UDS, quoted by the paper from Yu et al. 2022 (10k expert + 1M random; no std)"}
 
 RUNS_CSV_FIELDS = ("env", "variant", "seed", "final", "best", "final_return", "best_return", "evaluations",
                    "dropped_after_collapse", "final_window", "combo_seconds", "q_push_up_last",
                    "ref_data_return", "mlflow_run_id", "artifact_train_combo", "artifact_train_dynamics",
-                   "artifact_train_reward")
+                   "artifact_train_reward", "artifact_train_bc")
 
 
 @dataclass(frozen=True)
@@ -198,13 +202,19 @@ def records(tr: Tracker, children, collapse: Optional[CollapseRule] = None) -> l
         window = int(float(r.data.params.get("run.final_window", 10)))
         extra = {"combo_seconds": round(float(epoch_s.sum() + eval_s.sum()), 1),
                  **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "")
-                    for s in ("train_combo", "train_dynamics", "train_reward")}}
+                    for s in ("train_combo", "train_dynamics", "train_reward", "train_bc")}}
         rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, push_up=push_up,
                         ref_return=float(ref[-1]) if len(ref) else None, extra=extra)
         if collapse is not None and env in collapse.envs:
             rec.keep = collapse.cut(scores)
         out.append(rec)
     return sorted(out, key=lambda x: (x.env, list(VARIANTS).index(x.variant) if x.variant in VARIANTS else 99, x.seed))
+
+
+def _paper_cell(p) -> str:
+    if p is None:
+        return "—"
+    return f"{p[0]:.1f} ± {p[1]:.1f}" if p[1] is not None else f"{p[0]:.1f}*"
 
 
 def _mean_std(vals: list[float]) -> str:
@@ -219,8 +229,8 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
              f"**final** = mean normalized score of a run's last {'/'.join(map(str, windows))} evaluations, "
              "**best** = its best single evaluation; mean ± std over seeds (population std), "
              "**IQM** = interquartile mean of the final scores with its 95% stratified-bootstrap interval "
-             "(rliable, 2000 resamples). paper = the paper's Table 1 (final, mean ± std). Every run is in "
-             "`runs.csv`.", "",
+             "(rliable, 2000 resamples). paper = the paper's Table 1 (final, mean ± std), or a number it quotes "
+             "(marked *, with its source below the table). Every run is in `runs.csv`.", "",
              f"**{collapse.describe()}.**" if collapse else "No evaluations were dropped (the collapse rule is off).", ""]
     for e in envs:
         by_v: dict[str, list[RunRecord]] = defaultdict(list)
@@ -240,8 +250,9 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
                                  for r in rs)
             lines.append(f"| {v.upper()} {desc} | {len(rs)} | {_mean_std([r.final for r in rs])} | "
                          f"{f'{i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}]' if i else '—'} | {_mean_std([r.best for r in rs])} | "
-                         f"{f'{p[0]:.1f} ± {p[1]:.1f}' if p else '—'} | {per_seed} |")
-        lines.append("")
+                         f"{_paper_cell(p)} | {per_seed} |")
+        notes = [f"\\* {note}." for (pe, pv), note in PAPER_NOTES.items() if pe == e and pv in by_v]
+        lines += [""] + notes + ([""] if notes else [])
     return "\n".join(lines)
 
 

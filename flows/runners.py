@@ -38,7 +38,7 @@ from typing import Any, Optional
 from combou_core.errors import CombouError
 
 RUNNERS = ("local", "process", "dask", "ray")
-GPU_STAGES = frozenset({"train_dynamics", "train_reward", "label_unlabeled", "train_combo"})
+GPU_STAGES = frozenset({"train_dynamics", "train_reward", "label_unlabeled", "train_combo", "train_bc"})
 
 log = logging.getLogger("combou")
 

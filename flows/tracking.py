@@ -80,7 +80,7 @@ class Tracker:
         return run.info.run_id
 
     def child(self, parent_id: str, run_name: str, identity: str, params: dict[str, Any], tags: dict[str, str]) -> str:
-        """A child run for `identity` (the run's train_combo key). An unfinished child with the same
+        """A child run for `identity` (the run's train_combo or train_bc key). An unfinished child with the same
         identity (a killed or crashed launch) is continued, not duplicated."""
         found = self.client.search_runs(
             [self.experiment_id], filter_string=f"tags.`combou.identity` = '{identity}'",
@@ -181,7 +181,7 @@ class EpochLogger:
         self.last_flush = time.time()
 
     def __call__(self, stage: str, metrics: dict) -> None:
-        if stage != "train_combo" or "epoch" not in metrics:
+        if stage not in ("train_combo", "train_bc") or "epoch" not in metrics:  # the policy stages
             return
         self.pending.append(metrics)
         if len(self.pending) >= self.every or time.time() - self.last_flush > self.seconds:

@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from combou_core.config import ComboConfig, ConfigBase, ConfigError, EnsembleConfig, _positive, _require
+from combou_core.config import (BCConfig, CDSConfig, ComboConfig, ConfigBase, ConfigError, EnsembleConfig, _positive,
+                                _require)
 
 PROFILES_DIR = Path(__file__).parent / "profiles"
 
@@ -58,6 +59,27 @@ class RunSettings(ConfigBase):
 
 
 @dataclass(frozen=True)
+class BCSettings(ConfigBase):
+    """Behaviour cloning (variant `bc`). The actor's widths, batch size, epochs, steps per epoch and
+    evaluation schedule are the [combo] section's, so BC is trained and evaluated like every method."""
+
+    loss: str = "nll"
+    """"nll" (maximum likelihood) or "mse" (squared error of the deterministic action); `BCConfig.loss`."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+
+    def __post_init__(self):
+        BCConfig(loss=self.loss, lr=self.lr)  # validates both, naming the field
+
+    def for_run(self, combo: ComboConfig) -> BCConfig:
+        """The BC trainer's config: these settings and [combo]'s actor, batch, budget and evaluation."""
+        return BCConfig(loss=self.loss, lr=self.lr, actor_hidden=combo.sac.actor_hidden,
+                        batch_size=combo.sac.batch_size, epochs=combo.epochs, steps_per_epoch=combo.steps_per_epoch,
+                        eval_episodes=combo.eval_episodes, eval_every=combo.eval_every,
+                        checkpoint_every=combo.checkpoint_every)
+
+
+@dataclass(frozen=True)
 class PipelineConfig(ConfigBase):
     profile: str = "custom"
     """Name of the profile this config came from (a tag on every run)."""
@@ -68,7 +90,11 @@ class PipelineConfig(ConfigBase):
     reward: EnsembleConfig = field(default_factory=EnsembleConfig)
     """Reward model R(r | s, a)."""
     combo: ComboConfig = field(default_factory=ComboConfig)
-    """COMBO actor-critic."""
+    """COMBO actor-critic (and CQL: the variants with no model share)."""
+    cds: CDSConfig = field(default_factory=CDSConfig)
+    """Conservative Data Sharing (variants cds_uds and combo_cds; enters only their artifact keys)."""
+    bc: BCSettings = field(default_factory=BCSettings)
+    """Behaviour cloning (variant bc)."""
     run: RunSettings = field(default_factory=RunSettings)
     """Device, threads, evaluation protocol."""
     env_overrides: dict = field(default_factory=dict)

@@ -3,6 +3,11 @@
     dataset (L source, U source) -> split -> train_dynamics ┐
                                            -> train_reward ─┼-> label_unlabeled -> train_combo -> evaluate
                                                             └──────────────────────┘
+    model-free CQL (no model share in the critic batch):  split -> train_combo -> evaluate
+    behaviour cloning:                                    split -> train_bc -> evaluate
+
+A run's plan holds only the stages its variant reads: no dynamics model for a variant whose critic
+batch has no model share, no reward model unless rollouts or U's labels need one.
 
 A `StageCall` is one stage with its config and its input calls; its key (the artifact key) hashes the
 stage name and version, the config and the input keys, so a plan's keys are known before anything runs
@@ -28,8 +33,9 @@ import torch
 
 from combou_core.buffers import TransitionBuffer
 from combou_core.checkpoint import atomic_save, safe_load
+from combou_core.bc import BCTrainer
 from combou_core.combo import ComboData, ComboTrainer
-from combou_core.config import ComboConfig, EnsembleConfig
+from combou_core.config import BCConfig, CDSConfig, ComboConfig, EnsembleConfig
 from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
 from combou_core.envs import REF_RETURNS, env_spec, resolve_env_id, short_name, termination_fn
 from combou_core.errors import CombouError
@@ -46,7 +52,15 @@ from .store import Artifact, ArtifactStore, artifact_key, file_digest
 
 log = logging.getLogger("combou")
 
-STAGE_ORDER = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "evaluate")
+STAGE_ORDER = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "train_bc",
+               "evaluate")
+POLICY_STAGES = ("train_combo", "train_bc")
+"""The stages that train a run's policy (one per plan): the run's MLflow identity and live metrics."""
+
+
+def policy_call(calls: dict[str, "StageCall"]) -> "StageCall":
+    """The call in a plan (`plan_run`) that trains the run's policy."""
+    return next(calls[s] for s in POLICY_STAGES if s in calls)
 
 
 @dataclass(frozen=True)
@@ -182,35 +196,62 @@ def compute_combo(call, inputs, out, ctx, scratch) -> dict:
     env_id = c["env"]
     spec = env_spec(env_id)
     variant = VariantSpec.from_dict(c["variant"])
-    L, U = _split_data(inputs["split"])
+    split = inputs["split"]
+    L = read_dataset(split.file("L.h5"))
     u_buf = None
     if variant.u_rewards != "none" or "U" in variant.rollout_starts:
+        U = read_dataset(split.file("U.h5"))
         rew = np.load(inputs["labels"].file("rewards.npy"), allow_pickle=False) if "labels" in inputs else None
         u_buf = _buffer(U, ctx.device, rew if rew is not None else np.zeros(len(U), np.float32))
-    data = ComboData(
-        labeled=_buffer(L, ctx.device), unlabeled=u_buf,
-        dynamics=ProbabilisticEnsemble.load(inputs["dynamics"].file("dynamics.pt"), ctx.device),
-        reward_model=ProbabilisticEnsemble.load(inputs["reward"].file("reward.pt"), ctx.device),
-        terminated=termination_fn(env_id), action_low=spec.action_low, action_high=spec.action_high)
+    load = lambda name: (ProbabilisticEnsemble.load(inputs[name].file(f"{name}.pt"), ctx.device)  # noqa: E731
+                         if name in inputs else None)  # model-free CQL has neither model
+    data = ComboData(labeled=_buffer(L, ctx.device), unlabeled=u_buf, dynamics=load("dynamics"),
+                     reward_model=load("reward"), terminated=termination_fn(env_id), action_low=spec.action_low,
+                     action_high=spec.action_high)
     cfg = ComboConfig.from_dict(c["combo"])
     ref = {"ref/data_return": float(discounted_returns(L.rewards, L.terminals, L.timeouts, cfg.sac.gamma).mean())}
     trainer = ComboTrainer(data, cfg, variant, env_id, seed=c["seed"], device=ctx.device,
-                           checkpoint=scratch / "checkpoint.pt", reference_metrics=ref)
-    if trainer.resumed_from:
-        log.info("train_combo %s: resuming from epoch %d", call.label, trainer.resumed_from)
-        for m in trainer.history:  # the tracker skips epochs it already has
-            ctx.report(call.stage, m)
-    hold = int(os.environ.get("COMBOU_HOLD_AFTER_EPOCH", "0"))
-    for m in _progress(trainer.run, cfg.epochs, trainer.epoch, f"COMBO {call.label}", ctx.progress):
-        ctx.report(call.stage, m)
-        if hold and m["epoch"] == hold:
-            _hold(scratch)
-    actor = trainer.agent.actor
-    atomic_save({"state_dict": actor.state_dict(), "config": json.dumps(cfg.sac.to_dict()),
-                 "obs_dim": spec.obs_dim, "act_dim": spec.act_dim}, out / "policy.pt")
+                           checkpoint=scratch / "checkpoint.pt", reference_metrics=ref,
+                           cds=CDSConfig.from_dict(c["cds"]) if "cds" in c else None)
+    _train(trainer, cfg.epochs, call, ctx, scratch, "COMBO")
+    _save_policy(trainer.agent.actor, cfg.sac.to_dict(), spec, out)
     atomic_save(trainer.agent.state_dict(), out / "agent.pt")
     (out / "history.json").write_text(json.dumps(trainer.history))
     return {k: v for k, v in trainer.history[-1].items()} if trainer.history else {}
+
+
+def compute_bc(call, inputs, out, ctx, scratch) -> dict:
+    c = call.config
+    env_id = c["env"]
+    spec = env_spec(env_id)
+    L = read_dataset(inputs["split"].file("L.h5"))
+    cfg = BCConfig.from_dict(c["bc"])
+    trainer = BCTrainer(_buffer(L, ctx.device), cfg, spec.action_low, spec.action_high, env_id, seed=c["seed"],
+                        device=ctx.device, checkpoint=scratch / "checkpoint.pt")
+    _train(trainer, cfg.epochs, call, ctx, scratch, "BC")
+    _save_policy(trainer.actor, {"actor_hidden": list(cfg.actor_hidden)}, spec, out)
+    (out / "history.json").write_text(json.dumps(trainer.history))
+    return {k: v for k, v in trainer.history[-1].items()} if trainer.history else {}
+
+
+def _train(trainer, epochs: int, call: StageCall, ctx: StageContext, scratch: Path, name: str) -> None:
+    """Run a policy trainer (COMBO or BC) to the end, reporting each epoch; a resumed trainer first
+    reports the epochs its checkpoint holds (the tracker skips those it already has)."""
+    if trainer.resumed_from:
+        log.info("%s %s: resuming from epoch %d", call.stage, call.label, trainer.resumed_from)
+        for m in trainer.history:
+            ctx.report(call.stage, m)
+    hold = int(os.environ.get("COMBOU_HOLD_AFTER_EPOCH", "0"))
+    for m in _progress(trainer.run, epochs, trainer.epoch, f"{name} {call.label}", ctx.progress):
+        ctx.report(call.stage, m)
+        if hold and m["epoch"] == hold:
+            _hold(scratch)
+
+
+def _save_policy(actor: TanhGaussianActor, config: dict, spec, out: Path) -> None:
+    """policy.pt: the actor's weights and the config holding its `actor_hidden` (`load_policy`)."""
+    atomic_save({"state_dict": actor.state_dict(), "config": json.dumps(config),
+                 "obs_dim": spec.obs_dim, "act_dim": spec.act_dim}, out / "policy.pt")
 
 
 def _hold(scratch: Path) -> None:
@@ -239,21 +280,19 @@ def _progress(run, total: int, done: int, desc: str, enabled: bool):
 
 
 def load_policy(path: Path, env_id: str) -> TanhGaussianActor:
-    from combou_core.config import SACConfig
-
     blob = safe_load(path)
-    sac = SACConfig.from_dict(json.loads(blob["config"]))
+    hidden = tuple(json.loads(blob["config"])["actor_hidden"])  # a SACConfig (COMBO) or BC's widths
     spec = env_spec(env_id)
-    actor = TanhGaussianActor(spec.obs_dim, spec.act_dim, sac.actor_hidden, spec.action_low, spec.action_high)
+    actor = TanhGaussianActor(spec.obs_dim, spec.act_dim, hidden, spec.action_low, spec.action_high)
     actor.load_state_dict(blob["state_dict"])
     return actor.eval()
 
 
 def compute_evaluate(call, inputs, out, ctx, scratch) -> dict:
     c = call.config
-    combo = inputs["combo"]
-    history = json.loads(combo.file("history.json").read_text())
-    actor = load_policy(combo.file("policy.pt"), c["env"])
+    policy = inputs["combo"] if "combo" in inputs else inputs["policy"]  # train_combo's or train_bc's
+    history = json.loads(policy.file("history.json").read_text())
+    actor = load_policy(policy.file("policy.pt"), c["env"])
     ev = evaluate(actor, c["env"], c["episodes"], seed=c["seed"])
     metrics = {f"final_eval/{k.split('/', 1)[1]}": v for k, v in ev.items()}
     scores = [h["eval/normalized_score"] for h in history if "eval/normalized_score" in h]
@@ -274,6 +313,7 @@ STAGES: dict[str, Stage] = {
     "train_reward": Stage(1, _compute_ensemble("reward", "reward")),
     "label_unlabeled": Stage(1, compute_label),
     "train_combo": Stage(1, compute_combo),
+    "train_bc": Stage(1, compute_bc),
     "evaluate": Stage(1, compute_evaluate),
 }
 
@@ -321,22 +361,36 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
     unl = dataset_call(d.unlabeled_source, env_id, d.n_unlabeled, d.seed, store, "unlabeled")
     split = StageCall("split", {"n_labeled": d.n_labeled, "n_unlabeled": d.n_unlabeled, "seed": d.seed},
                       (("labeled", lab), ("unlabeled", unl)), label=f"{name}")
-    dyn = StageCall("train_dynamics", {"model": cfg.dynamics.to_dict(), "sources": sorted(variant.dynamics_data),
-                                       "seed": seed}, (("split", split),), label=f"{name}/s{seed}/P[{'+'.join(sorted(variant.dynamics_data))}]")
-    rew = StageCall("train_reward", {"model": cfg.reward.to_dict(), "sources": sorted(variant.reward_data),
-                                     "seed": seed}, (("split", split),), label=f"{name}/s{seed}/R[{'+'.join(sorted(variant.reward_data))}]")
-    calls = {"dataset": lab, "split": split, "train_dynamics": dyn, "train_reward": rew}
-    combo_inputs: list[tuple[str, StageCall]] = [("split", split), ("dynamics", dyn), ("reward", rew)]
-    if variant.u_rewards == "predicted":
-        labels = StageCall("label_unlabeled", {"u_rewards": "predicted"}, (("split", split), ("reward", rew)),
-                           label=f"{name}/s{seed}")
-        calls["label_unlabeled"] = labels
-        combo_inputs.append(("labels", labels))
-    combo = StageCall("train_combo", {"combo": cfg.combo.to_dict(), "variant": variant.to_dict(), "env": env_id,
-                                      "seed": seed}, tuple(combo_inputs), label=label)
+    calls: dict[str, StageCall] = {"dataset": lab, "split": split}
+    policy_inputs: list[tuple[str, StageCall]] = [("split", split)]
+    if variant.dynamics_data:  # empty for a variant with no model share (CQL, BC)
+        calls["train_dynamics"] = dyn = StageCall(
+            "train_dynamics", {"model": cfg.dynamics.to_dict(), "sources": sorted(variant.dynamics_data), "seed": seed},
+            (("split", split),), label=f"{name}/s{seed}/P[{'+'.join(sorted(variant.dynamics_data))}]")
+        policy_inputs.append(("dynamics", dyn))
+    if variant.reward_data:
+        calls["train_reward"] = rew = StageCall(
+            "train_reward", {"model": cfg.reward.to_dict(), "sources": sorted(variant.reward_data), "seed": seed},
+            (("split", split),), label=f"{name}/s{seed}/R[{'+'.join(sorted(variant.reward_data))}]")
+        policy_inputs.append(("reward", rew))
+        if variant.u_rewards == "predicted":
+            labels = StageCall("label_unlabeled", {"u_rewards": "predicted"}, (("split", split), ("reward", rew)),
+                               label=f"{name}/s{seed}")
+            calls["label_unlabeled"] = labels
+            policy_inputs.append(("labels", labels))
+    if variant.learner == "bc":
+        policy = StageCall("train_bc", {"bc": cfg.bc.for_run(cfg.combo).to_dict(), "variant": variant.to_dict(),
+                                        "env": env_id, "seed": seed}, tuple(policy_inputs), label=label)
+        ev_input = ("policy", policy)
+    else:
+        combo_cfg = {"combo": cfg.combo.to_dict(), "variant": variant.to_dict(), "env": env_id, "seed": seed}
+        if variant.u_filter == "cds":  # only the filtering variants' keys hold the filter's settings
+            combo_cfg["cds"] = cfg.cds.to_dict()
+        policy = StageCall("train_combo", combo_cfg, tuple(policy_inputs), label=label)
+        ev_input = ("combo", policy)
     ev = StageCall("evaluate", {"env": env_id, "episodes": cfg.run.final_eval_episodes, "seed": 1_000_000 + seed,
-                                "final_window": cfg.run.final_window}, (("combo", combo),), label=label)
-    calls.update({"train_combo": combo, "evaluate": ev})
+                                "final_window": cfg.run.final_window}, (ev_input,), label=label)
+    calls.update({policy.stage: policy, "evaluate": ev})
     return calls
 
 

@@ -59,6 +59,8 @@ def make_trainer(variant: VariantSpec, with_u: bool = True, push_down_states: st
                       rollout=RolloutConfig(start_states=50, horizon=2, every=10, retain=2),
                       epochs=1, steps_per_epoch=1, eval_episodes=0, push_down_states=push_down_states)
     trainer = ComboTrainer(data, cfg, variant, None, seed=0)
+    if trainer.model_buffer is None:  # model-free (CQL)
+        return trainer
     m = 200
     trainer.model_buffer.add(torch.full((m, OBS), MODEL_MARK), torch.rand(m, ACT) * 2 - 1,
                              torch.zeros(m), torch.full((m, OBS), MODEL_MARK), torch.zeros(m))
