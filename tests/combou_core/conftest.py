@@ -13,7 +13,7 @@ from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
 from combou_core.envs import termination_fn
 
 from core_testlib import (PD_GAINS, PENDULUM, SMALL_ENSEMBLE, collect_pd_episodes,  # noqa: F401
-                          tiny_combo_config, without_timings)
+                          collect_random_transitions, tiny_combo_config, without_timings)
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -49,3 +49,25 @@ def pendulum_models(pendulum_data):
 def pendulum_combo_data(pendulum_data, pendulum_models):
     dyn, rew = pendulum_models
     return ComboData(pendulum_data["buffer"], None, dyn, rew, termination_fn(PENDULUM), (-3.0,), (3.0,))
+
+
+@pytest.fixture(scope="session")
+def pendulum_unlabeled():
+    """5000 random-policy transitions with reward 0 (UDS's labels for U)."""
+    a = collect_random_transitions()
+    return TransitionBuffer.from_arrays(a["obs"], a["act"], a["next_obs"], a["done"], None)
+
+
+@pytest.fixture(scope="session")
+def pendulum_uds_combo_data(pendulum_data, pendulum_unlabeled):
+    """v2's routing on the pendulum: P on L∪U, R on L∪U with reward 0 on U, U in the critic's data."""
+    L, U = pendulum_data["buffer"], pendulum_unlabeled
+    x = torch.cat([torch.cat([L.obs, L.act], 1), torch.cat([U.obs, U.act], 1)])
+    labeled = torch.cat([torch.ones(L.size, dtype=torch.bool), torch.zeros(U.size, dtype=torch.bool)])
+    dyn = ProbabilisticEnsemble(5, 4, SMALL_ENSEMBLE)
+    for _ in train_ensemble(dyn, x, torch.cat([L.next_obs - L.obs, U.next_obs - U.obs]), labeled):
+        pass
+    rew = ProbabilisticEnsemble(5, 1, SMALL_ENSEMBLE)
+    for _ in train_ensemble(rew, x, torch.cat([L.rew, U.rew])[:, None], labeled, name="reward"):
+        pass
+    return ComboData(L, U, dyn, rew, termination_fn(PENDULUM), (-3.0,), (3.0,))

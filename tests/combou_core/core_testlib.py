@@ -44,6 +44,30 @@ def collect_pd_episodes(episodes: int = 5, noise: float = 0.3, seed: int = 0):
     return arrays, returns
 
 
+def collect_random_transitions(n: int = 5000, seed: int = 0):
+    """n transitions of the uniform-random policy on InvertedPendulum-v5 (the unlabeled data of the
+    baseline tests: episodes of a few steps, far from the PD expert's states); rewards are dropped
+    by the caller."""
+    env = gym.make(PENDULUM)
+    rng = np.random.default_rng(seed)
+    cols: dict[str, list] = {k: [] for k in ("obs", "act", "next_obs", "done")}
+    try:
+        o, _ = env.reset(seed=seed)
+        episode = 0
+        while len(cols["obs"]) < n:
+            a = rng.uniform(-3, 3, size=1).astype(np.float32)
+            o2, _, te, tr, _ = env.step(a)
+            for k, v in zip(cols, (o, a, o2, te)):
+                cols[k].append(v)
+            o = o2
+            if te or tr:
+                episode += 1
+                o, _ = env.reset(seed=seed + episode)
+    finally:
+        env.close()
+    return {k: np.asarray(v, dtype=np.float32) for k, v in cols.items()}
+
+
 def tiny_combo_config(**changes) -> ComboConfig:
     """A COMBO config small enough for a few-second test on the pendulum data."""
     base = ComboConfig()

@@ -1,4 +1,5 @@
-"""End to end: COMBO (b1) learns InvertedPendulum-v5 from 5000 expert transitions collected here.
+"""End to end: COMBO (b1) learns InvertedPendulum-v5 from 5000 expert transitions collected here, and
+so does each baseline row (CQL, CQL+UDS, CDS+UDS, COMBO+CDS, with 5000 random transitions as U; BC).
 
 Recipe, measured on the loaded 2-core box: 64x64 actor and critics, actor_lr 1e-3, critic_lr 1e-3,
 init_alpha 0.1, alpha_lr 1e-3, cql_weight 5, no actor cosine schedule, model rollouts of 1000 starts x
@@ -11,10 +12,14 @@ allows 20 epochs.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
+import pytest
+
+from combou_core.bc import BCTrainer
 from combou_core.combo import ComboTrainer
-from combou_core.config import ComboConfig, RolloutConfig
+from combou_core.config import BCConfig, ComboConfig, RolloutConfig
 from combou_core.variants import VARIANTS
 
 from core_testlib import PENDULUM
@@ -44,3 +49,54 @@ def test_combo_b1_reaches_90_percent_of_expert_on_inverted_pendulum(pendulum_dat
         f"COMBO b1 stayed below 90% of the expert ({0.9 * expert_return}) for {EPOCH_BUDGET} epochs: "
         f"returns by epoch {returns}")
     print(f"reached {returns[-1]} at epoch {len(returns)} in {elapsed:.0f} s; returns {returns}")
+
+
+# --- the baselines, on the same data and recipe ------------------------------------------------------
+def recipe(**changes) -> ComboConfig:
+    """The measured b1 recipe above (its rollout settings are unused by the model-free rows)."""
+    base = ComboConfig()
+    cfg = ComboConfig(
+        sac=base.sac.replace(actor_hidden=(64, 64), critic_hidden=(64, 64), actor_lr=1e-3, critic_lr=1e-3,
+                             init_alpha=0.1, alpha_lr=1e-3),
+        rollout=RolloutConfig(start_states=1000, horizon=5, every=250, retain=5),
+        epochs=EPOCH_BUDGET, steps_per_epoch=250, eval_episodes=5, cql_weight=5.0, actor_lr_cosine=False)
+    return cfg.replace(**changes)
+
+
+def first_epoch_at_90_percent(run, name: str) -> list[float]:
+    t0 = time.time()
+    returns = []
+    for m in run():
+        returns.append(m["eval/return"])
+        if m["eval/return"] >= 900.0:
+            break
+    assert returns[-1] >= 900.0, (f"{name} stayed below 90% of the expert (900) for {len(returns)} epochs: "
+                                  f"returns by epoch {returns}")
+    print(f"{name}: reached {returns[-1]} at epoch {len(returns)} in {time.time() - t0:.0f} s; returns {returns}")
+    return returns
+
+
+@pytest.mark.parametrize("name", ["cql", "cql_uds", "cds_uds", "combo_cds"])
+def test_baseline_reaches_90_percent_of_expert_on_inverted_pendulum(name, pendulum_combo_data, pendulum_uds_combo_data):
+    """CQL on L; CQL+UDS and CDS+UDS on L plus 5000 random transitions with reward 0 (no model:
+    ComboData without dynamics or reward model); COMBO+CDS with v2's models (P and R on L∪U)."""
+    v = VARIANTS[name]
+    data = pendulum_combo_data if name == "cql" else pendulum_uds_combo_data
+    if not v.uses_model:
+        data = dataclasses.replace(data, dynamics=None, reward_model=None)
+    trainer = ComboTrainer(data, recipe(), v, PENDULUM, seed=0)
+    assert (trainer.model_buffer is None) == (not v.uses_model)
+    first_epoch_at_90_percent(trainer.run, name)
+    if v.uses_model:
+        assert trainer.model_buffer.size > 0
+    if v.u_filter == "cds":  # the filter ran, and kept some but not all of U's rows
+        kept = [h["cds/kept_fraction"] for h in trainer.history]
+        assert all(0 < k < 1 for k in kept), kept
+
+
+@pytest.mark.parametrize("loss", ["nll", "mse"])
+def test_bc_reaches_90_percent_of_expert_on_inverted_pendulum(loss, pendulum_data):
+    cfg = BCConfig(loss=loss, actor_hidden=(64, 64), batch_size=256, epochs=EPOCH_BUDGET, steps_per_epoch=250,
+                   eval_episodes=5)
+    trainer = BCTrainer(pendulum_data["buffer"], cfg, (-3.0,), (3.0,), PENDULUM, seed=0)
+    first_epoch_at_90_percent(trainer.run, f"bc ({loss})")

@@ -1,6 +1,7 @@
-"""The five variants as data routing: batch composition, push-down / push-up sets, rollout starts,
-and the rewards U carries (`labeling.unlabeled_rewards`: none for b1/v1, 0 for v2, R's predictions for
-b2/v3)."""
+"""The variants as data routing: batch composition, push-down / push-up sets, rollout starts, and the
+rewards U carries (`labeling.unlabeled_rewards`: none for b1/v1, 0 for v2, R's predictions for
+b2/v3); the baselines' rows (model-free CQL rows have no model buffer, rollouts or models); the
+table's new columns stay out of the five paper rows' dicts (their artifact keys)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from combou_core.combo import ComboData, ComboTrainer
 from combou_core.config import ComboConfig, EnsembleConfig, RolloutConfig
 from combou_core.dynamics import ProbabilisticEnsemble
 from combou_core.labeling import unlabeled_rewards
-from combou_core.variants import SOURCES, VARIANTS, VariantError, VariantSpec, get_variant
+from combou_core.variants import (BASELINES, PAPER_VARIANTS, SOURCES, VARIANTS, VariantError, VariantSpec, get_variant,
+                                   resolve_variants)
 
 OBS, ACT = 3, 1
 U_MARK, MODEL_MARK = 7.0, -7.0  # U and model states are constant rows, L states are N(0, 1)
@@ -27,6 +29,10 @@ EXPECTED = {
     "v1": ({"L": 128, "model": 128},             {"model"},      {"L"},        "none",      {"L", "U"}, {"L"}),
     "v2": ({"L": 128, "U": 64, "model": 64},     {"model"},      {"L", "U"},   "zero",      {"L", "U"}, {"L", "U"}),
     "v3": ({"L": 128, "U": 64, "model": 64},     {"model", "U"}, {"L"},        "predicted", {"L", "U"}, {"L"}),
+    "cql": ({"L": 256},                          {"L"},          {"L"},        "none",      set(),      set()),
+    "cql_uds": ({"L": 128, "U": 128},            {"L", "U"},     {"L", "U"},   "zero",      set(),      set()),
+    "cds_uds": ({"L": 128, "U": 128},            {"L", "U"},     {"L", "U"},   "zero",      set(),      set()),
+    "combo_cds": ({"L": 128, "U": 64, "model": 64}, {"model"},   {"L", "U"},   "zero",      {"L", "U"}, {"L", "U"}),
 }
 
 
@@ -76,15 +82,19 @@ def test_variant_routing(name, push_down_states):
     v = VARIANTS[name]
     assert get_variant(name.upper()) is v
     assert (v.u_rewards, set(v.dynamics_data), set(v.reward_data)) == (u_rewards, p_data, r_data)
-    assert v.uses_unlabeled == (name != "b1")
+    assert v.uses_unlabeled == (name not in ("b1", "cql"))
+    assert v.uses_model == ("model" in counts)
 
     trainer = make_trainer(v, push_down_states=push_down_states)
     assert trainer.counts == counts
     assert sum(trainer.counts.values()) == trainer.cfg.sac.batch_size
 
-    # Rollouts branch from L for b1/v1, from L ∪ U for the others.
-    starts = set(source_of(trainer.start_obs))
-    assert starts == ({"L"} if name in ("b1", "v1") else {"L", "U"})
+    # Rollouts branch from L for b1/v1, from L ∪ U for the others; CQL has no model to roll out.
+    if v.uses_model:
+        starts = set(source_of(trainer.start_obs))
+        assert starts == ({"L"} if name in ("b1", "v1") else {"L", "U"})
+    else:
+        assert trainer.model_buffer is None and not hasattr(trainer, "start_obs")
 
     # The minibatch is assembled source by source.
     batch, slices = trainer.sample_batch()
@@ -96,7 +106,7 @@ def test_variant_routing(name, push_down_states):
     if "U" in slices:
         u = slices["U"]
         sa = torch.cat([batch.obs[u], batch.act[u]], 1)
-        want = torch.zeros(64) if u_rewards == "zero" else trainer.data.reward_model.predict_mean(sa).squeeze(-1)
+        want = torch.zeros(counts["U"]) if u_rewards == "zero" else trainer.data.reward_model.predict_mean(sa).squeeze(-1)
         torch.testing.assert_close(batch.rew[u], want)
         assert u_rewards == "zero" or float(batch.rew[u].std()) > 0  # predictions vary with the action
 
@@ -120,14 +130,16 @@ def test_variant_routing(name, push_down_states):
     assert torch.equal(got_rows, want_rows) and torch.equal(got_n, want_n)  # the same multiset of states
 
     # Push-up: the mean of Q(s, a) over the push-up rows of the batch.
-    rows = {"L": (128, 1.0), "U": (64, 10.0)}
-    expected_up = sum(rows[s][0] * rows[s][1] for s in push_up) / sum(rows[s][0] for s in push_up)
+    value = {"L": 1.0, "U": 10.0}
+    expected_up = sum(counts[s] * value[s] for s in push_up) / sum(counts[s] for s in push_up)
     assert float(metrics["q/push_up"]) == pytest.approx(expected_up)
 
-    # And a whole gradient step runs (with a real rollout into the model buffer).
-    trainer.do_rollout()
+    # And a whole gradient step runs (with a real rollout into the model buffer where there is a model).
+    if v.uses_model:
+        trainer.do_rollout()
     out = trainer.train_step()
     assert all(bool(torch.isfinite(t)) for t in out.values())
+    assert ("cds/kept_fraction" in out) == (v.u_filter == "cds")
 
 
 def test_unlabeled_rewards_per_variant():
@@ -196,3 +208,48 @@ def test_variant_spec_round_trips_and_fractions():
     assert zero_share.batch_fractions == {"L": 0.5, "U": 0.25, "model": 0.25}
     dropped = dataclasses.replace(VARIANTS["b1"], critic_batch=(("L", 0.5), ("U", 0.0), ("model", 0.5)))
     assert dropped.batch_fractions == {"L": 0.5, "model": 0.5}  # a zero share is no source at all
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(critic_batch=(("L", 0.5), ("U", 0.5)), dynamics_data=("L",)), "dynamics_data must be empty"),
+    (dict(critic_batch=(("L", 0.5), ("U", 0.5)), dynamics_data=(), rollout_starts=("L",)), "rollout_starts must be empty"),
+    (dict(critic_batch=(("L", 0.5), ("U", 0.5)), dynamics_data=(), rollout_starts=()),
+     "reward_data must be empty: nothing uses R"),
+    (dict(u_filter="cds", critic_batch=(("L", 0.5), ("model", 0.5)), u_rewards="none", reward_data=("L",),
+          push_up=("L",)), "u_filter = cds filters U's rows, but U is not in the critic batch"),
+    (dict(u_filter="maybe"), "u_filter must be one of all, cds"),
+    (dict(learner="dqn"), "learner must be one of combo, bc"),
+    (dict(learner="bc"), "learner = bc clones L's actions"),
+])
+def test_variant_spec_validation_of_the_new_columns(changes, message):
+    with pytest.raises(VariantError, match=message):
+        spec(**changes)
+
+
+def test_model_free_rows_have_no_model_stages_and_bc_no_critic_routing():
+    for name in ("cql", "cql_uds", "cds_uds", "bc"):
+        v = VARIANTS[name]
+        assert not v.uses_model and v.dynamics_data == v.reward_data == v.rollout_starts == ()
+    assert VARIANTS["bc"].push_down == VARIANTS["bc"].push_up == () and VARIANTS["bc"].learner == "bc"
+    assert VARIANTS["combo_cds"].uses_model and VARIANTS["combo_cds"].u_filter == "cds"
+    # combo_cds is v2 (same P, R, rollouts, shares) with the filter on U: it reuses v2's models.
+    v2, cc = VARIANTS["v2"].to_dict(), VARIANTS["combo_cds"].to_dict()
+    assert {k: v for k, v in cc.items() if k not in ("name", "u_filter")} == {k: v for k, v in v2.items() if k != "name"}
+
+
+def test_new_columns_stay_out_of_the_paper_rows_dicts():
+    """The five rows' dicts are their artifact keys' input: exactly the eight keys they always had."""
+    for name in PAPER_VARIANTS:
+        assert sorted(VARIANTS[name].to_dict()) == sorted(["name", "dynamics_data", "reward_data", "u_rewards",
+                                                          "critic_batch", "push_down", "push_up", "rollout_starts"])
+    assert VARIANTS["cds_uds"].to_dict()["u_filter"] == "cds" and "learner" not in VARIANTS["cds_uds"].to_dict()
+    assert VARIANTS["bc"].to_dict()["learner"] == "bc"
+
+
+def test_variant_groups():
+    assert resolve_variants(["all"]) == list(PAPER_VARIANTS) == ["b1", "b2", "v1", "v2", "v3"]
+    assert resolve_variants(["baselines"]) == list(BASELINES) == ["cql", "cql_uds", "cds_uds", "combo_cds", "bc"]
+    assert resolve_variants(["bc", "ALL", "b1"]) == ["b1", "b2", "v1", "v2", "v3", "bc"]  # table order, each once
+    assert list(VARIANTS) == [*PAPER_VARIANTS, *BASELINES]
+    with pytest.raises(VariantError, match="unknown variant 'cql2'.*groups?: all \\(b1 b2 v1 v2 v3\\), baselines"):
+        resolve_variants(["cql2"])
