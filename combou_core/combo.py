@@ -9,10 +9,11 @@ critics go through the critic ensemble in one forward pass, together with the TD
 actions are detached (the conservative term trains the critics only).
 
 Which data feeds the TD batch, the push-down and push-up sets, and the rollout starts is the variant's
-routing (`variants.py`): the trainer only reads the table. A variant with no model share in its batch
-is model-free CQL (no dynamics or reward model, no rollouts, no model buffer); one with
-`u_filter = "cds"` passes each batch's U rows through Conservative Data Sharing first (`cds.py`). `ComboConfig.push_down_states` = "batch"
+routing (`variants.py`): the trainer only reads the table. `ComboConfig.push_down_states` = "batch"
 (the default, OfflineRL-Kit's `rho_s = "mix"`) widens the push-down set to every state of the batch.
+A variant with no model share in its batch is model-free CQL (no dynamics or reward model, no
+rollouts, no model buffer); one with `u_filter = "cds"` passes each batch's U rows through
+Conservative Data Sharing first (`cds.py`), whose weights make the batch means weighted means.
 """
 
 from __future__ import annotations

@@ -173,7 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("stage", help="rerun one stage from cache (and, with --downstream, what depends on it)")
     s.add_argument("stage_name", choices=STAGE_NAMES, metavar="NAME", help=" | ".join(STAGE_NAMES))
     s.add_argument("--env", required=True)
-    s.add_argument("--variant", default=None, help="default: every variant's call of this stage")
+    s.add_argument("--variant", default=None,
+                   help="a variant or group (default: all, the paper's five); e.g. --variant bc for train_bc")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--force", action="store_true", help="recompute even though the artifact is cached")
     s.add_argument("--downstream", action="store_true", help="also recompute every stage that reads it")

@@ -253,3 +253,26 @@ def test_variant_groups():
     assert list(VARIANTS) == [*PAPER_VARIANTS, *BASELINES]
     with pytest.raises(VariantError, match="unknown variant 'cql2'.*groups?: all \\(b1 b2 v1 v2 v3\\), baselines"):
         resolve_variants(["cql2"])
+
+
+
+def test_cds_weights_reach_push_down_and_push_up():
+    """With U's rows weighted 0, the conservative term is that of the L rows alone. A critic and actor
+    whose values ignore the sampled actions (test_combo's) make the push-down exact."""
+    from test_combo import StateActor, StateCritic
+
+    trainer = make_trainer(VARIANTS["cds_uds"], push_down_states="batch")
+    trainer.agent.critic, trainer.agent.actor = StateCritic(), StateActor()
+    batch, slices = trainer.sample_batch()
+    q = torch.zeros(2, 256)
+    q[:, slices["L"]], q[:, slices["U"]] = 1.0, 10.0
+    w = torch.ones(256)
+    w[slices["U"]] = 0.0
+    _, weighted = trainer.conservative_loss(batch, slices, q, weights=w)
+    _, plain = trainer.conservative_loss(batch, slices, q)
+    assert float(weighted["q/push_up"]) == pytest.approx(1.0)  # U's 10s are out
+    assert float(plain["q/push_up"]) == pytest.approx(5.5)
+    trainer.push_down, trainer.variant = ("L",), VARIANTS["cql"]  # the same batch's L rows, alone
+    _, l_only = trainer.conservative_loss(batch, {"L": slices["L"]}, q[:, slices["L"]])
+    assert float(weighted["q/push_down"]) == pytest.approx(float(l_only["q/push_down"]), rel=1e-5)
+    assert float(plain["q/push_down"]) != pytest.approx(float(l_only["q/push_down"]), rel=1e-3)
