@@ -76,7 +76,7 @@ class UnlabeledFilter:
             batch = Batch(*(x[idx] for x in batch))
             slices = {k: _shift(s, u, n_u) for k, s in slices.items()}
             q_kept = q_u[keep]
-            metrics.update({"cds/kept_fraction": torch.tensor(n_u / q_u.shape[0], device=q_u.device),
+            metrics.update({"cds/kept_fraction": q_u.new_full((), n_u / q_u.shape[0]),  # no host copy: graph-safe
                             "cds/threshold": q_kept.min(), "cds/q_kept": q_kept.mean()})
             return batch, slices, None, metrics
         w_u, threshold = percentile_weights(q_u, q_l, self.cfg.percentile, self.cfg.weights, self.cfg.soft_scale)
