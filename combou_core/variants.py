@@ -16,13 +16,16 @@ The baselines (`BASELINES`), the same trainer with other routing (`u_filter` and
 two columns only they set; `to_dict` leaves a column at its default out, so the five rows above
 serialize, and hash into artifact keys, exactly as before these columns existed):
 
-| variant   | P, R, rollouts | U's rewards | critic batch (TD)      | push-down | push-up | u_filter | learner |
-|-----------|----------------|-------------|------------------------|-----------|---------|----------|---------|
-| cql       | — (no model)   | (U unused)  | L                      | L         | L       | all      | combo   |
-| cql_uds   | — (no model)   | 0           | ½ L, ½ U               | L∪U       | L∪U     | all      | combo   |
-| cds_uds   | — (no model)   | 0           | ½ L, ½ U (CDS-kept)    | L∪U       | L∪U     | cds      | combo   |
-| combo_cds | as v2          | 0           | ½ L, ¼ U (CDS), ¼ model| model     | L∪U     | cds      | combo   |
-| bc        | — (no model)   | (U unused)  | L (the actor's batch)  | —         | —       | all      | bc      |
+| variant   | P, R, rollouts     | U's rewards | critic batch (TD)       | push-down | push-up | u_filter | learner |
+|-----------|--------------------|-------------|-------------------------|-----------|---------|----------|---------|
+| cql       | — (no model)       | (U unused)  | L                       | L         | L       | all      | combo   |
+| cql_uds   | — (no model)       | 0           | ½ L, ½ U                | L∪U       | L∪U     | all      | combo   |
+| cds_uds   | — (no model)       | 0           | ½ L, ½ U (CDS-kept)     | L∪U       | L∪U     | cds      | combo   |
+| combo_cds | v2's (L∪U, L∪U r=0,| 0           | ½ L, ¼ U (CDS), ¼ model | model     | L∪U     | cds      | combo   |
+|           |  starts L∪U)       |             |                         |           |         |          |         |
+| bc        | — (no model)       | (U unused)  | L (the actor's batch)   | —         | —       | all      | bc      |
+
+The filter's settings are configuration (`CDSConfig`, the pipeline's [cds] section), not columns.
 
 A row with no model share in its critic batch has no dynamics model, reward model or rollouts: its
 `dynamics_data`, `reward_data` and `rollout_starts` are empty, and its plan has no such stages.

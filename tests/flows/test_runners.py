@@ -195,7 +195,7 @@ def test_gpu_stages_are_annotated_for_dask(monkeypatch):
 
     assert needs_gpu(_params("train_combo", "cuda")) and needs_gpu(_params("train_dynamics", "cuda:1"))
     assert not needs_gpu(_params("dataset", "cuda")) and not needs_gpu(_params("train_combo", "cpu"))
-    assert {"train_combo", "train_dynamics", "train_reward", "label_unlabeled"} == GPU_STAGES
+    assert {"train_combo", "train_bc", "train_dynamics", "train_reward", "label_unlabeled"} == GPU_STAGES
     seen = []
     monkeypatch.setattr(DaskTaskRunner, "submit", lambda self, task, parameters, wait_for=None, dependencies=None:
                         seen.append((parameters["call"].stage, dict(dask.get_annotations()))))
