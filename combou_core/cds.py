@@ -66,8 +66,10 @@ class UnlabeledFilter:
         """(batch, slices, weights or None, metrics). For top_fraction the returned batch holds only the
         kept `n_u` of U's candidates (no weights); for percentile, all rows with weights (B,)."""
         u, lab = slices["U"], slices["L"]
-        q_l = conservative_q(critic, batch.obs[lab], batch.act[lab])
-        q_u = conservative_q(critic, batch.obs[u], batch.act[u])
+        n_l = lab.stop - lab.start
+        rows = lambda x: torch.cat([x[lab], x[u]])  # noqa: E731  (one critic pass for both)
+        q = conservative_q(critic, rows(batch.obs), rows(batch.act))
+        q_l, q_u = q[:n_l], q[n_l:]
         metrics = {"cds/q_labeled": q_l.mean()}
         if self.cfg.rule == "top_fraction":
             keep = top_rows(q_u, n_u)
