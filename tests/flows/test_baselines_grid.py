@@ -10,20 +10,29 @@ from combou_core.variants import BASELINES
 from flows.cli import build_parser, _variants
 from flows.flows import grid
 from flows.tracking import Tracker
+from pipeline.config import load_config
 
 NAME = "t-baselines"
 
 
 @pytest.fixture(scope="module")
-def baselines_grid(smoke_cfg):
-    return grid(smoke_cfg, ["Hopper-v5"], list(BASELINES), [0], name=NAME, progress=False)
+def baselines_cfg():
+    """The smoke profile with one dynamics and reward setting changed: combo_cds trains its own P[L+U]
+    and R[L+U] rather than computing v2's for test_grid (which counts the models its grid computes in
+    this session's shared store)."""
+    return load_config("smoke", overrides=("dynamics.max_epochs=3", "reward.max_epochs=3"))
+
+
+@pytest.fixture(scope="module")
+def baselines_grid(baselines_cfg):
+    return grid(baselines_cfg, ["Hopper-v5"], list(BASELINES), [0], name=NAME, progress=False)
 
 
 def test_baselines_grid_runs_with_their_own_stages_and_tags(baselines_grid):
     out = baselines_grid
     assert not out.failed, [r.error for r in out.failed]
     assert sorted(r.variant for r in out.runs) == sorted(BASELINES)
-    # Only combo_cds trains models: one P and one R, both on L∪U (v2's, shared if v2 ran before).
+    # Only combo_cds trains models: one P and one R, both on L∪U (v2's, at the same settings).
     by_stage = {}
     for s in out.stages:
         by_stage.setdefault(s["stage"], []).append(s["label"])
@@ -50,9 +59,9 @@ def test_baselines_grid_runs_with_their_own_stages_and_tags(baselines_grid):
         assert [a.path for a in tr.client.list_artifacts(c.info.run_id, "models")]
 
 
-def test_baselines_rerun_computes_nothing(baselines_grid, smoke_cfg, caplog):
+def test_baselines_rerun_computes_nothing(baselines_grid, baselines_cfg, caplog):
     caplog.set_level(logging.INFO, logger="combou")
-    again = grid(smoke_cfg, ["Hopper-v5"], list(BASELINES), [0], name=NAME, progress=False)
+    again = grid(baselines_cfg, ["Hopper-v5"], list(BASELINES), [0], name=NAME, progress=False)
     assert not again.failed
     assert {s["how"] for s in again.stages} == {"cached"}
     assert len(again.stages) == len(baselines_grid.stages)
