@@ -51,10 +51,19 @@ def _seeds(seeds: list[int]) -> list[int]:
     return seeds
 
 
-def _config(args):
+def _config(args, sweep_ok: bool = False):
     from pipeline.config import load_config
 
-    return load_config(args.profile, tuple(args.config or ()), tuple(args.set or ()))
+    return load_config(args.profile, tuple(args.config or ()), tuple(args.set or ()), sweep_ok=sweep_ok)
+
+
+def _sweep(args, cfg):
+    """The launch's sweep (config files' [sweep] tables, then --sweep), every point validated now."""
+    from pipeline.sweep import load_sweep
+
+    sweep = load_sweep(tuple(args.config or ()), tuple(args.sweep or ()))
+    sweep.points(cfg)
+    return sweep
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -85,7 +94,8 @@ def _print_outcome(out) -> int:
     for r in out.runs:
         score = r.metrics.get("final/normalized_score")
         s = f"final/normalized_score {score:.1f}" if score is not None else r.error
-        print(f"  {r.env} {r.variant} seed {r.seed}: {r.status.lower()}  {s}")
+        point = f" {r.sweep}" if r.sweep else ""
+        print(f"  {r.env} {r.variant} seed {r.seed}{point}: {r.status.lower()}  {s}")
     computed = sum(1 for s in out.stages if s["how"] == "computed")
     cached = sum(1 for s in out.stages if s["how"] == "cached")
     print(f"stages: {computed} computed, {cached} cached, {len(out.stages) - computed - cached} failed or skipped")
@@ -98,11 +108,13 @@ def _print_outcome(out) -> int:
 def cmd_grid(args) -> int:
     from .flows import grid
 
-    cfg = _config(args)
+    sweeping = args.command == "grid"  # `run` is one point: no sweeps
+    cfg = _config(args, sweep_ok=sweeping)
+    sweep = _sweep(args, cfg) if sweeping else None
     envs, variants, seeds = _envs(args.envs), _variants(args.variants), _seeds(args.seeds)
     _check_home()
     out = grid(cfg, envs, variants, seeds, name=args.name, runner=args.runner, workers=args.workers,
-               address=args.address, progress=not args.quiet)
+               address=args.address, progress=not args.quiet, sweep=sweep)
     return _print_outcome(out)
 
 
@@ -169,6 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--variants", nargs="+", default=["all"])
     g.add_argument("--seeds", nargs="+", type=int, default=[0])
     g.add_argument("--name", default="combou", help="MLflow experiment (grid name)")
+    g.add_argument("--sweep", action="append", metavar="KEY=V1,V2,...",
+                   help="a config key as one more grid axis, e.g. data.n_labeled=1000,10000,100000 (repeatable: "
+                        "the product of all; also a [sweep] table in --config)")
     _add_config_args(g)
     g.set_defaults(func=cmd_grid)
 

@@ -1,4 +1,5 @@
-"""The Prefect flow: a variant × env × seed grid as a DAG of stage tasks over the artifact store.
+"""The Prefect flow: a variant × env × seed grid (× sweep point) as a DAG of stage tasks over the
+artifact store.
 
 Every stage call's artifact key is known before anything runs (`pipeline.stages.plan_run`), so the
 flow submits each unique stage once, however many runs need it, with its inputs as `wait_for`. The
@@ -14,6 +15,7 @@ import json
 import logging
 import os
 import time
+from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -27,8 +29,10 @@ from prefect.cache_policies import CacheKeyFnPolicy  # noqa: E402
 
 from combou_core.envs import short_name  # noqa: E402
 from combou_core.variants import VARIANTS, VariantSpec  # noqa: E402
+from combou_core.errors import CombouError  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
 from pipeline.stages import StageCall, StageContext, plan_run, run_stage  # noqa: E402
+from pipeline.sweep import Sweep, SweepPoint  # noqa: E402
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 
 from . import lifecycle  # noqa: E402
@@ -95,6 +99,8 @@ class RunOutcome:
     status: str
     metrics: dict = field(default_factory=dict)
     error: str = ""
+    sweep: str = ""
+    """The run's sweep point ('n_labeled=1000'), '' without a sweep."""
 
 
 @dataclass
@@ -113,19 +119,40 @@ class GridOutcome:
 def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[int], name: str = "combou",
          runner: str = "local", workers: int = 1, address: Optional[str] = None,
          force_stages: tuple[str, ...] = (), force_scope: Optional[dict] = None, downstream: bool = False,
-         progress: bool = True) -> GridOutcome:
-    """Plan the grid (raising on any bad input before compute starts), then run the flow."""
+         progress: bool = True, sweep: Optional[Sweep] = None) -> GridOutcome:
+    """Plan the grid (raising on any bad input before compute starts), then run the flow. With a
+    `sweep`, every (env, variant, seed) runs at each of its points (`cfg` is their base)."""
     from .runners import make_task_runner
 
     store = ArtifactStore()
-    specs = [VARIANTS[v] for v in variants]
-    plans = {(e, v.name, s): plan_run(cfg, e, v, s, store) for e in envs for v in specs for s in seeds}
+    sweep = sweep or Sweep()
+    points = sweep.points(cfg)
+    plans = _plan_grid(points, envs, variants, seeds, store)
     force_keys = _force_keys(plans, force_stages, force_scope or {}, downstream)
     task_runner = make_task_runner(runner, workers, address, cfg.run.threads, device=cfg.run.device)
     f = grid_flow.with_options(task_runner=task_runner, flow_run_name=f"{name}")
     runs = [list(k) for k in plans]
     with _flow_api(lambda: Tracker(name)):  # MLflow's import and store setup while the API boots
-        return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress)
+        return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress,
+                 sweep_axes=[[k, list(v)] for k, v in sweep.axes])
+
+
+def _plan_grid(points: list[SweepPoint], envs: list[str], variants: list[str], seeds: list[int],
+               store: ArtifactStore) -> dict[tuple, dict[str, StageCall]]:
+    """(env, variant, seed, point index) -> that run's stage calls. A plan that fails (a dataset too
+    small for a point's sizes, say) raises naming the point."""
+    plans = {}
+    for i, p in enumerate(points):
+        try:
+            for e in envs:
+                for v in variants:
+                    for s in seeds:
+                        plans[(e, v, s, i)] = plan_run(p.config, e, VARIANTS[v], s, store)
+        except CombouError as err:
+            if not p.values:
+                raise
+            raise type(err)(f"sweep point {p.suffix}: {err}") from None
+    return plans
 
 
 @contextlib.contextmanager
@@ -142,7 +169,7 @@ def _flow_api(meanwhile=None):
 def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: bool) -> set[str]:
     """Keys to recompute: the named stages of the runs in scope, plus (downstream) what reads them."""
     keys: set[str] = set()
-    for (env, variant, seed), calls in plans.items():
+    for (env, variant, seed, _), calls in plans.items():
         if any(scope.get(k) not in (None, v) for k, v in (("env", env), ("variant", variant), ("seed", seed))):
             continue
         keys |= {calls[s].key for s in stages if s in calls}
@@ -159,31 +186,54 @@ def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: b
 
 
 @flow(name="combou-grid", log_prints=True, persist_result=False)
-def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], progress: bool = True) -> GridOutcome:
+def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], progress: bool = True,
+              sweep_axes: Optional[list] = None) -> GridOutcome:
     lifecycle.arm()  # SIGINT/SIGTERM stop the launch, not Prefect's handler (which waits for the stages)
     t0 = time.time()
     logger = log  # plain logging: one line per stage, whatever Prefect's own log level
     cfg = PipelineConfig.from_dict(cfg_dict)
+    sweep = Sweep(tuple((k, tuple(v)) for k, v in sweep_axes or ()))
+    points = sweep.points(cfg)
     home = str(combou_home())
     store = ArtifactStore()
-    plans = {(e, v, int(s)): plan_run(cfg, e, VARIANTS[v], int(s), store) for e, v, s in runs}
+    plans = {(e, v, int(s), int(i)): plan_run(points[int(i)].config, e, VARIANTS[v], int(s), store)
+             for e, v, s, i in runs}
     tracker = Tracker(name)
     envs = sorted({k[0] for k in plans})
     variants = sorted({k[1] for k in plans})
     seeds = sorted({k[2] for k in plans})
-    parent = tracker.start_parent(name, flatten(cfg.to_dict()), {
+    parent_params = flatten(cfg.to_dict())
+    if sweep.axes:  # the whole definition, for the record and the report's axis order
+        parent_params["sweep"] = sweep.definition()
+    parent = tracker.start_parent(name, parent_params, {
         "profile": cfg.profile, "envs": ",".join(envs), "variants": ",".join(variants),
         "seeds": ",".join(map(str, seeds)), "combou.home": home})
     base = {"home": home, "device": cfg.run.device, "threads": cfg.run.threads, "tracking_uri": tracker.uri,
             "experiment": name, "progress": progress}
     children: dict[tuple, str] = {}
-    for (env, variant, seed), calls in plans.items():
+    for (env, variant, seed, i), calls in plans.items():
         spec: VariantSpec = VARIANTS[variant]
-        params = {**flatten(cfg.for_env(env).to_dict()), **{f"variant.{k}": v for k, v in spec.to_dict().items()},
-                  "env": env, "seed": seed}
-        children[(env, variant, seed)] = tracker.child(
-            parent, f"{short_name(env)}-{variant}-s{seed}", calls["train_combo"].key, params,
-            {"env": short_name(env), "variant": variant, "seed": str(seed), "profile": cfg.profile, "grid": name})
+        point = points[i]
+        params = {**flatten(point.config.for_env(env).to_dict()),
+                  **{f"variant.{k}": v for k, v in spec.to_dict().items()}, "env": env, "seed": seed}
+        run_name = f"{short_name(env)}-{variant}-s{seed}" + (f"-{point.suffix}" if point.values else "")
+        identity = calls["train_combo"].key + (f"-{point.identity}" if point.values else "")
+        children[(env, variant, seed, i)] = tracker.child(
+            parent, run_name, identity, params,
+            {"env": short_name(env), "variant": variant, "seed": str(seed), "profile": cfg.profile, "grid": name,
+             **point.tags})
+
+    # A stage's log line names the sweep points it serves when it does not serve them all.
+    serves: dict[str, set] = defaultdict(set)
+    for (_, _, _, i), calls in plans.items():
+        for c in calls["evaluate"].walk():
+            serves[c.key].add(i)
+
+    def shown(c: StageCall) -> str:
+        mine = serves[c.key]
+        if not sweep.axes or len(mine) == len(points):
+            return c.label
+        return f"{c.label} [{' | '.join(points[i].suffix for i in sorted(mine))}]"
 
     futures: dict[str, Any] = {}
     calls_by_key: dict[str, StageCall] = {}
@@ -204,13 +254,14 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
         if state.is_completed():
             res = fut.result()
             how = "cached" if state.name == "Cached" or res["cached"] else "computed"
-            logger.info("%s %s: %s (%.1f s) at %s", c.stage, c.label, how, res["seconds"], res["path"])
-            stages.append({**res, "how": how, "label": c.label})
+            logger.info("%s %s: %s (%.1f s) at %s", c.stage, shown(c), how, res["seconds"], res["path"])
+            stages.append({**res, "how": how, "label": shown(c)})
         else:
-            stages.append({"stage": c.stage, "key": key, "label": c.label, "how": state.name.lower(),
+            stages.append({"stage": c.stage, "key": key, "label": shown(c), "how": state.name.lower(),
                            "error": _state_error(state)})
 
-    outcomes = [_finish_run(tracker, children[run], calls, futures, run) for run, calls in plans.items()]
+    outcomes = [_finish_run(tracker, children[run], calls, futures, run, points[run[3]].suffix)
+                for run, calls in plans.items()]
     ok = all(r.status == "FINISHED" for r in outcomes)
     tracker.log_metrics(parent, {"grid/runs": len(outcomes), "grid/failed": sum(r.status != "FINISHED" for r in outcomes),
                                  "grid/seconds": time.time() - t0})
@@ -226,21 +277,21 @@ def _state_error(state) -> str:
     return state.message or state.name
 
 
-def _finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: tuple) -> RunOutcome:
-    env, variant, seed = run
+def _finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: tuple, point: str) -> RunOutcome:
+    env, variant, seed, _ = run
     failed = [c for c in calls["evaluate"].walk() if not futures[c.key].state.is_completed()]
     if failed:
         first = failed[0]
         err = f"{first.stage} {first.label}: {_state_error(futures[first.key].state)}"
         tracker.set_tag(run_id, "combou.error", err[:5000])
         tracker.finish(run_id, "FAILED")
-        return RunOutcome(env, variant, seed, run_id, "FAILED", error=err)
+        return RunOutcome(env, variant, seed, run_id, "FAILED", error=err, sweep=point)
     with tracker.exclusive():  # a concurrent launch of the same grid finishes this run too
-        return _log_finished_run(tracker, run_id, calls, run)
+        return _log_finished_run(tracker, run_id, calls, run, point)
 
 
-def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple) -> RunOutcome:
-    env, variant, seed = run
+def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple, point: str) -> RunOutcome:
+    env, variant, seed, _ = run
     store = ArtifactStore()
     combo = store.get("train_combo", calls["train_combo"].key, verify=False)
     ev = store.get("evaluate", calls["evaluate"].key, verify=False)
@@ -263,7 +314,7 @@ def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple) ->
             if art is not None:
                 tracker.log_artifact(run_id, art.file(fname), "models")
     tracker.finish(run_id, "FINISHED")
-    return RunOutcome(env, variant, seed, run_id, "FINISHED", final)
+    return RunOutcome(env, variant, seed, run_id, "FINISHED", final, sweep=point)
 
 
 @flow(name="combou-stage", log_prints=True, persist_result=False)

@@ -12,6 +12,13 @@ COMBOU_HOME/reports/<name>/ (or `--out`), all logged to the grid's parent run:
   Monte-Carlo return), the check that the critic is neither running away nor collapsing.
 `report.md` is kept as a copy of `table1.md` with the figures linked, for older links.
 
+For a grid with sweep axes (`combou grid --sweep ...`), runs are told apart by their sweep point too:
+`table1.md` has a table per (env, sweep point) and, per env, one table of every point's final score by
+variant; `runs.csv` a `sweep.<key>` column per axis; and per env and axis, `sweep_<env>_<axis>.png`
+plots the final score against the swept value (one line per variant, mean ± std over seeds; log x where
+the values span a decade or more; categorical values, like data sources, in the sweep's order) with
+its numbers in `sweep_<env>.csv`.
+
 The collapse rule (`collapse=CollapseRule(...)`, off by default) is the paper's treatment of Hopper:
 "we ignore the data points after the sudden decrease". Written out, for the envs it names: smooth a
 run's evaluation curve (the figures' EMA), track its running best; the curve has collapsed at the
@@ -37,6 +44,8 @@ from combou_core.evaluation import final_and_best
 from combou_core.variants import VARIANTS
 from pipeline.store import combou_home
 
+from .sweep_report import axes_of, write_sweep
+from .sweep_report import points as sweep_points
 from .tracking import Tracker, tracking_uri
 
 # The paper's Table 1 (D4RL normalized score, mean ± std).
@@ -98,6 +107,8 @@ class RunRecord:
     ref_return: Optional[float] = None
     """ref/data_return: L's discounted Monte-Carlo return."""
     extra: dict = field(default_factory=dict)
+    sweep: dict = field(default_factory=dict)
+    """The run's sweep point as tagged: {'data.n_labeled': '1000'} ({} without a sweep)."""
 
     def __post_init__(self):
         if self.keep < 0:
@@ -119,7 +130,13 @@ class RunRecord:
                 "evaluations": len(self.scores), "dropped_after_collapse": len(self.scores) - self.keep,
                 "final_window": self.final_window, "mlflow_run_id": self.run_id,
                 "q_push_up_last": round(float(q[-1]), 2) if len(q) else "",
-                "ref_data_return": round(self.ref_return, 2) if self.ref_return is not None else "", **self.extra}
+                "ref_data_return": round(self.ref_return, 2) if self.ref_return is not None else "", **self.extra,
+                **{f"sweep.{k}": v for k, v in self.sweep.items()}}
+
+    @property
+    def point(self) -> str:
+        """'data.n_labeled=1000' ('' without a sweep)."""
+        return ", ".join(f"{k}={v}" for k, v in self.sweep.items())
 
 
 def smooth(y: np.ndarray, weight: float = 0.6) -> np.ndarray:
@@ -173,9 +190,13 @@ def collect(name: str, parent_run_id: Optional[str] = None):
     runs = c.search_runs([tr.experiment_id], filt, max_results=5000, order_by=["attributes.start_time DESC"])
     latest: dict = {}
     for r in runs:
-        ident = (r.data.tags.get("env"), r.data.tags.get("variant"), r.data.tags.get("seed"))
+        ident = (r.data.tags.get("env"), r.data.tags.get("variant"), r.data.tags.get("seed"), _sweep_tags(r))
         latest.setdefault(ident, r)
     return tr, parent_run_id, list(latest.values())
+
+
+def _sweep_tags(run) -> tuple:
+    return tuple(sorted((k.removeprefix("sweep."), v) for k, v in run.data.tags.items() if k.startswith("sweep.")))
 
 
 def _history(tr: Tracker, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -200,35 +221,40 @@ def records(tr: Tracker, children, collapse: Optional[CollapseRule] = None) -> l
                  **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "")
                     for s in ("train_combo", "train_dynamics", "train_reward")}}
         rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, push_up=push_up,
-                        ref_return=float(ref[-1]) if len(ref) else None, extra=extra)
+                        ref_return=float(ref[-1]) if len(ref) else None, extra=extra, sweep=dict(_sweep_tags(r)))
         if collapse is not None and env in collapse.envs:
             rec.keep = collapse.cut(scores)
         out.append(rec)
-    return sorted(out, key=lambda x: (x.env, list(VARIANTS).index(x.variant) if x.variant in VARIANTS else 99, x.seed))
+    return sorted(out, key=lambda x: (x.env, list(VARIANTS).index(x.variant) if x.variant in VARIANTS else 99,
+                                      x.point, x.seed))
 
 
 def _mean_std(vals: list[float]) -> str:
     return f"{np.mean(vals):.1f} ± {np.std(vals):.1f}" if vals else "—"
 
 
-def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Optional[CollapseRule]) -> str:
+def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Optional[CollapseRule],
+                   axes: Optional[list] = None) -> str:
+    """Table 1: a table per env (per env and sweep point when the grid has sweep `axes`)."""
     envs = sorted({r.env for r in recs})
     windows = sorted({r.final_window for r in recs})
     lines = [f"# COMBOU report: {name}", "",
-             f"Experiment `{name}`, newest finished run per (env, variant, seed); logged to grid run `{parent}`. "
+             f"Experiment `{name}`, newest finished run per (env, variant, seed{', sweep point' if axes else ''}); "
+             f"logged to grid run `{parent}`. "
              f"**final** = mean normalized score of a run's last {'/'.join(map(str, windows))} evaluations, "
              "**best** = its best single evaluation; mean ± std over seeds (population std), "
              "**IQM** = interquartile mean of the final scores with its 95% stratified-bootstrap interval "
              "(rliable, 2000 resamples). paper = the paper's Table 1 (final, mean ± std). Every run is in "
              "`runs.csv`.", "",
              f"**{collapse.describe()}.**" if collapse else "No evaluations were dropped (the collapse rule is off).", ""]
-    for e in envs:
+    groups = [(e, p) for e in envs for p in (sweep_points([r for r in recs if r.env == e], axes) if axes else [""])]
+    for e, point in groups:
         by_v: dict[str, list[RunRecord]] = defaultdict(list)
         for r in recs:
-            if r.env == e:
+            if r.env == e and r.point == point:
                 by_v[r.variant].append(r)
         iqm = iqm_interval({v: [r.final for r in rs] for v, rs in by_v.items()})
-        lines += [f"## {e}", "",
+        lines += [f"## {e}" + (f": {point}" if point else ""), "",
                   "| method | seeds | final | final IQM [95% CI] | best | paper | final per seed |",
                   "|---|---|---|---|---|---|---|"]
         for v in sorted(by_v, key=lambda v: list(VARIANTS).index(v) if v in VARIANTS else 99):
@@ -254,8 +280,11 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for v in VARIANTS:
-        rs = [r for r in recs if r.env == env and r.variant == v]
+    # one line per variant, or per variant and sweep point in a sweep grid
+    groups = sorted({(r.variant, r.point) for r in recs if r.env == env and r.variant in VARIANTS},
+                    key=lambda g: (list(VARIANTS).index(g[0]), g[1]))
+    for v, point in groups:
+        rs = [r for r in recs if r.env == env and r.variant == v and r.point == point]
         series = [(r.epochs[: r.keep], smooth(r.scores[: r.keep])) if kind == "curves" else r.push_up for r in rs]
         series = [(x, y) for x, y in series if len(x)]
         if not series:
@@ -263,7 +292,8 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path) -> None:
         n = min(len(x) for x, _ in series)
         ys = np.stack([y[:n] for _, y in series])
         mean, std = ys.mean(0), ys.std(0)
-        ax.plot(series[0][0][:n], mean, label=f"{v.upper()} {VARIANTS[v].description} (n={len(series)})")
+        what = f"{v.upper()} {VARIANTS[v].description}" + (f", {point}" if point else "")
+        ax.plot(series[0][0][:n], mean, label=f"{what} (n={len(series)})")
         ax.fill_between(series[0][0][:n], mean - std, mean + std, alpha=0.2)
     if kind == "curves":
         ax.set_ylabel("normalized score")
@@ -291,14 +321,19 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
         raise CombouError(f"grid {parent} in {name!r} has no finished runs with evaluations to report")
     out = Path(out_dir) if out_dir else combou_home() / "reports" / name
     out.mkdir(parents=True, exist_ok=True)
-    md = table_markdown(name, parent, recs, collapse)
+    axes = axes_of(recs, tr.client.get_run(parent).data.params.get("sweep")) if any(r.sweep for r in recs) else []
+    md = table_markdown(name, parent, recs, collapse, axes)
+    sweep_files: list[Path] = []
+    if axes:
+        overview, sweep_files = write_sweep(recs, axes, out)
+        md += "\n" + overview
     (out / "table1.md").write_text(md + "\n")
     with open(out / "runs.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=RUNS_CSV_FIELDS)
+        w = csv.DictWriter(f, fieldnames=RUNS_CSV_FIELDS + tuple(f"sweep.{k}" for k, _ in axes))
         w.writeheader()
         for r in recs:
             w.writerow(r.row())
-    pngs = []
+    pngs = [p for p in sweep_files if p.suffix == ".png"]
     for e in sorted({r.env for r in recs}):
         for kind in ("curves", "q"):
             png = out / f"{kind}_{e}.png"
@@ -306,6 +341,6 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
             pngs.append(png)
     full = md + "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in pngs) + "\n"
     (out / "report.md").write_text(full)
-    for p in [out / "table1.md", out / "runs.csv", out / "report.md", *pngs]:
+    for p in [out / "table1.md", out / "runs.csv", out / "report.md", *pngs, *(f for f in sweep_files if f.suffix == ".csv")]:
         tr.log_artifact(parent, p, "report")
     return full, pngs

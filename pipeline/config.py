@@ -17,9 +17,11 @@ PROFILES_DIR = Path(__file__).parent / "profiles"
 @dataclass(frozen=True)
 class DataConfig(ConfigBase):
     labeled_source: str = "expert"
-    """Where L comes from: 'expert' (generated with the shipped expert), 'random', or a dataset id."""
+    """Where L comes from: 'expert' (generated with the shipped expert), 'random', 'medium' (the shipped
+    medium policy, about a third of the expert's return), 'medium-replay' (that policy's SAC replay
+    buffer), 'medium-expert' (half medium, half expert episodes), or a dataset id."""
     unlabeled_source: str = "random"
-    """Where U comes from: 'random', 'expert', or a dataset id (rewards are dropped)."""
+    """Where U comes from: any source L can come from (rewards are dropped)."""
     n_labeled: int = 10_000
     """Transitions in L."""
     n_unlabeled: int = 1_000_000
@@ -97,15 +99,17 @@ class PipelineConfig(ConfigBase):
         return d
 
 
-def set_path(d: dict, dotted: str, value: Any) -> None:
+def set_path(d: dict, dotted: str, value: Any, flag: str = "--set") -> None:
     keys = dotted.split(".")
     cur = d
     for k in keys[:-1]:
         if not isinstance(cur.get(k), dict):
-            raise ConfigError(f"--set {dotted}: {k!r} is not a config section")
+            raise ConfigError(f"{flag} {dotted}: {k!r} is not a config section")
         cur = cur[k]
     if keys[-1] not in cur:
-        raise ConfigError(f"--set {dotted}: unknown key {keys[-1]!r}; known here: {sorted(cur)}")
+        raise ConfigError(f"{flag} {dotted}: unknown key {keys[-1]!r}; known here: {sorted(cur)}")
+    if isinstance(cur[keys[-1]], dict) and keys[-1] != "env_overrides":
+        raise ConfigError(f"{flag} {dotted}: {keys[-1]!r} is a config section, not a setting")
     cur[keys[-1]] = value
 
 
@@ -153,8 +157,10 @@ def available_profiles() -> list[str]:
     return sorted(p.stem for p in PROFILES_DIR.glob("*.toml"))
 
 
-def load_config(profile: str = "smoke", files: tuple[str, ...] = (), overrides: tuple[str, ...] = ()) -> PipelineConfig:
-    """Profile, then config files in order, then `--set` overrides; validated as a whole."""
+def load_config(profile: str = "smoke", files: tuple[str, ...] = (), overrides: tuple[str, ...] = (),
+                sweep_ok: bool = False) -> PipelineConfig:
+    """Profile, then config files in order, then `--set` overrides; validated as a whole. A file's
+    `[sweep]` table is left to `pipeline.sweep` (a grid); elsewhere (`sweep_ok` false) it is an error."""
     ppath = PROFILES_DIR / f"{profile}.toml"
     if not ppath.exists():
         raise ConfigError(f"unknown profile {profile!r}: choose from {', '.join(available_profiles())}")
@@ -162,7 +168,11 @@ def load_config(profile: str = "smoke", files: tuple[str, ...] = (), overrides: 
     d = _merge(d, _read_file(ppath))
     d["profile"] = profile
     for f in files:
-        d = _merge(d, _read_file(Path(f)))
+        data = _read_file(Path(f))
+        if "sweep" in data and not sweep_ok:
+            raise ConfigError(f"config file {f} has a [sweep] table: sweeps run with `combou grid`")
+        data.pop("sweep", None)
+        d = _merge(d, data)
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. combo.cql_weight=1.0")

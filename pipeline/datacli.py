@@ -34,7 +34,7 @@ def register(subparsers) -> None:
 
     g = dsub.add_parser("generate", help="collect a dataset in the env (random or expert policy)")
     g.add_argument("--env", required=True, help="hopper, walker2d or a gymnasium id")
-    g.add_argument("--kind", required=True, choices=("random", "expert"))
+    g.add_argument("--kind", required=True, choices=("random", "expert", "medium", "medium-replay", "medium-expert"))
     g.add_argument("--n", type=_positive_int, default=1_000_000, help="transitions (default 1000000)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--expert-dir", type=Path, default=None, help="expert directory (default: shipped experts)")
@@ -65,6 +65,12 @@ def register(subparsers) -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", type=Path, default=expert_mod.SHIPPED_DIR, help="output directory (default: shipped)")
     t.set_defaults(func=cmd_expert_train)
+    m = esub.add_parser("medium", help="train a medium policy: the expert's SAC stopped near a third of its return")
+    m.add_argument("--env", required=True)
+    m.add_argument("--max-steps", type=_positive_int, default=300_000, help="stop here if the target is not reached")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--out", type=Path, default=expert_mod.MEDIUM_DIR, help="output directory (default: shipped)")
+    m.set_defaults(func=cmd_expert_medium)
 
 
 def _store_or_reuse(store: ArtifactStore, config: dict, make, name=None) -> int:
@@ -162,4 +168,18 @@ def cmd_expert_train(args) -> int:
               f"{card['sampled_return']:.1f} -> {Path(args.out) / short_name(env_id)}.pt")
     else:
         print(f"no new best expert for {env_id} in this run (see {Path(args.out)})")
+    return 0
+
+
+def cmd_expert_medium(args) -> int:
+    env_id = resolve_env_id(args.env)
+    store = ArtifactStore()
+    ckpt = store.scratch_dir("expert", f"{short_name(env_id)}-medium-s{args.seed}") / "checkpoint.pt"
+    card = expert_mod.train_medium(env_id, args.max_steps, Path(args.out), ckpt, seed=args.seed)
+    if not card:
+        print(f"no medium policy for {env_id} in this run (no evaluation reached half the target)")
+        return 0
+    print(f"medium {env_id}: eval return {card['eval_return']:.1f} (target {card['target_return']:.1f}) at step "
+          f"{card['env_steps']}, sampled return {card['sampled_return']:.1f}, replay buffer "
+          f"{card['replay']['transitions']} transitions -> {Path(args.out) / short_name(env_id)}.pt")
     return 0

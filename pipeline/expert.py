@@ -1,7 +1,11 @@
-"""Expert policies: train with the core's online SAC, save as a small state_dict plus a JSON card, load.
+"""Expert and medium policies: train with the core's online SAC, save as a small state_dict plus a JSON
+card, load.
 
-Shipped experts live in `pipeline/experts/<env>.pt` + `<env>.json`. The card records the training
-config, the command that made it, env steps, and the evaluated return and normalized score.
+Shipped experts live in `pipeline/experts/<env>.pt` + `<env>.json`; medium policies (D4RL's sense: the
+same SAC stopped at about a third of the expert's return) in `pipeline/experts/medium/`, each with the
+compact record of its replay buffer up to that point (`<env>-replay.npz`, see `pipeline.replay`). The
+card records the training config, the command that made it, env steps, and the evaluated return and
+normalized score.
 """
 
 from __future__ import annotations
@@ -23,6 +27,9 @@ from combou_core.nets import TanhGaussianActor
 from combou_core.online import OnlineRun
 
 SHIPPED_DIR = Path(__file__).parent / "experts"
+MEDIUM_DIR = SHIPPED_DIR / "medium"
+MEDIUM_FRACTION = 1 / 3
+"""A medium policy's target: this share of the expert card's (deterministic) return, as D4RL's."""
 
 # CleanRL's MuJoCo SAC settings (critic lr 1e-3) learn Hopper/Walker2d fastest per env step.
 EXPERT_SAC = OnlineSACConfig(sac=SACConfig(critic_lr=1e-3))
@@ -108,4 +115,74 @@ def train_expert(
                 }
                 save_expert(run.agent.actor, card, out_dir, name)
                 log(f"saved expert: return {best:.1f} over {final_eval_episodes} episodes -> {out_dir / name}.pt")
+    return card
+
+
+def train_medium(
+    env: str,
+    max_steps: int,
+    out_dir: Path,
+    checkpoint: Path,
+    seed: int = 0,
+    expert_dir: Optional[Path] = None,
+    fraction: float = MEDIUM_FRACTION,
+    eval_every: int = 2_000,
+    final_eval_episodes: int = 20,
+    log: Callable[[str], None] = print,
+    cfg: OnlineSACConfig = EXPERT_SAC,
+) -> dict:
+    """The expert's SAC, stopped near `fraction` of the expert card's return (the target).
+
+    Every `eval_every` env steps whose quick evaluation is at least half the target, the actor is
+    evaluated on `final_eval_episodes` episodes; the one nearest the target is saved to `out_dir` with
+    its card and the record of the replay buffer so far (medium-replay). Training stops at the first
+    such evaluation at or above the target, or at `max_steps`; the nearest one seen is kept, so the
+    checkpoint just below the target wins over a jump far past it."""
+    from .replay import record_buffer
+
+    env_id = resolve_env_id(env)
+    name = short_name(env_id)
+    _, expert_card_path = expert_paths(env_id, expert_dir)
+    if not expert_card_path.exists():
+        raise ExpertError(f"no expert card at {expert_card_path}: the medium target is a share of its return")
+    expert_card = json.loads(expert_card_path.read_text())
+    target = fraction * expert_card["eval_return"]
+    cfg = cfg.replace(total_steps=max_steps, eval_every=eval_every)
+    run = OnlineRun(env_id, cfg, seed=seed, checkpoint=checkpoint)
+    if run.resumed_from:
+        log(f"resuming {env_id} medium policy from step {run.resumed_from}")
+    card_path = out_dir / f"{name}.json"
+    best_gap = float("inf")
+    if card_path.exists() and run.resumed_from:
+        best_gap = abs(json.loads(card_path.read_text())["eval_return"] - target)
+    card: dict = {}
+    for rec in run.run():
+        log(f"{env_id} step {int(rec['step'])}: eval return {rec['eval/return']:.1f} (target {target:.1f})")
+        if rec["eval/return"] < 0.5 * target:
+            continue
+        with torch.random.fork_rng():  # card evaluations must not shift the training RNG stream
+            full = evaluate(run.agent.actor, env_id, final_eval_episodes, seed=123_456)
+            sampled = evaluate(run.agent.actor, env_id, final_eval_episodes, seed=654_321, deterministic=False)
+        gap = abs(full["eval/return"] - target)
+        log(f"  {final_eval_episodes}-episode return {full['eval/return']:.1f}, sampled {sampled['eval/return']:.1f}")
+        if gap < best_gap:
+            best_gap = gap
+            card = {
+                "env_id": env_id, "level": "medium", "env_steps": int(rec["step"]), "seed": seed,
+                "target_return": target, "target_fraction": fraction,
+                "expert_eval_return": expert_card["eval_return"],
+                "eval_return": full["eval/return"], "eval_return_std": full["eval/return_std"],
+                "eval_normalized_score": full.get("eval/normalized_score"),
+                "eval_episodes": final_eval_episodes, "eval_policy": "deterministic (tanh of mean)",
+                "sampled_return": sampled["eval/return"], "sampled_return_std": sampled["eval/return_std"],
+                "config": cfg.to_dict(),
+                "command": f"combou expert medium --env {name} --max-steps {max_steps} --seed {seed}",
+                "torch": torch.__version__,
+            }
+            out_dir.mkdir(parents=True, exist_ok=True)
+            card["replay"] = record_buffer(run, out_dir / f"{name}-replay.npz")
+            save_expert(run.agent.actor, card, out_dir, name)
+            log(f"saved medium policy: return {full['eval/return']:.1f} at step {int(rec['step'])} -> {out_dir / name}.pt")
+        if full["eval/return"] >= target:
+            break
     return card

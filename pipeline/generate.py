@@ -1,4 +1,6 @@
-"""Collect datasets in the gymnasium env: a uniform random policy, or an expert's sampled actions.
+"""Collect datasets in the gymnasium env: a uniform random policy, an expert's or a medium policy's
+sampled actions, medium + expert episodes (medium-expert), or the medium policy's replay buffer
+(medium-replay, rebuilt by `pipeline.replay`).
 
 Rollouts run in a synchronous vector env with SAME_STEP autoreset: the step that ends an episode
 returns the reset observation and puts the true final observation in infos["final_obs"], so every
@@ -12,16 +14,17 @@ done flag. Episodes still running at that point are discarded.
 
 from __future__ import annotations
 
+import json
 import sys
-from typing import Callable
+from typing import Callable, Optional
 
 import gymnasium as gym
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from combou_core.envs import env_spec, resolve_env_id
-from pipeline.dataset import DataError, Dataset, return_stats, validate_dataset
+from combou_core.envs import env_spec, resolve_env_id, short_name
+from pipeline.dataset import DataError, Dataset, recorded_episode_stats, return_stats, validate_dataset
 from pipeline.expert import expert_paths, load_expert
 from pipeline.store import file_digest
 
@@ -105,10 +108,14 @@ def collect(env_id: str, n: int, seed: int, policy: Policy, progress: bool = Tru
     return arrays, stats
 
 
-def _dataset(env_id: str, arrays: dict, stats: dict, source: str, policy: dict, provenance: dict) -> Dataset:
+def _dataset(env_id: str, arrays: dict, stats: Optional[dict], source: str, policy: dict, provenance: dict) -> Dataset:
+    """The Dataset, validated; `stats` None: the episode stats are computed from its rows."""
     validate_dataset(arrays, env_id, f"generated {source} data", require_rewards=True)
-    return Dataset(**arrays, env_id=env_id, role="labeled", source=source, provenance=provenance,
-                   policy=policy, episode_stats=stats)
+    ds = Dataset(**arrays, env_id=env_id, role="labeled", source=source, provenance=provenance,
+                 policy=policy, episode_stats=stats or {})
+    if stats is None:
+        ds.episode_stats = recorded_episode_stats(ds)
+    return ds
 
 
 def generate_random(env: str, n: int, seed: int = 0, progress: bool = True) -> Dataset:
@@ -124,25 +131,78 @@ def generate_random(env: str, n: int, seed: int = 0, progress: bool = True) -> D
     return _dataset(env_id, arrays, stats, "random", {"kind": "uniform random"}, prov)
 
 
-def generate_expert(env: str, n: int, seed: int = 0, expert_dir=None, progress: bool = True) -> Dataset:
-    """n transitions of the expert's sampled (not deterministic) actions, as D4RL's expert sets."""
+def generate_policy(env: str, n: int, seed: int = 0, directory=None, progress: bool = True,
+                    kind: str = "expert") -> Dataset:
+    """n transitions of a shipped policy's sampled (not deterministic) actions, as D4RL's expert and
+    medium sets: `kind` "expert" (pipeline/experts/) or "medium" (pipeline/experts/medium/), or the
+    policy in `directory`."""
+    from pipeline.expert import MEDIUM_DIR
+
     env_id = resolve_env_id(env)
     _check_n(n)
+    directory = directory if directory is not None else (MEDIUM_DIR if kind == "medium" else None)
     # A private torch RNG stream: seeded sampling, and the caller's global stream is left untouched
     # (building the actor before loading its weights draws from it too).
     with torch.random.fork_rng(devices=[]):
-        actor, card = load_expert(env_id, expert_dir)
+        actor, card = load_expert(env_id, directory)
         if card.get("env_id") != env_id:
-            raise DataError(f"expert card is for {card.get('env_id')!r}, not {env_id!r}")
+            raise DataError(f"{kind} card is for {card.get('env_id')!r}, not {env_id!r}")
 
         def policy(obs: np.ndarray) -> np.ndarray:
             return actor.act(torch.as_tensor(obs, dtype=torch.float32), deterministic=False).numpy()
 
         torch.manual_seed(seed)
-        arrays, stats = collect(env_id, n, seed, policy, progress, desc=f"{env_id} expert")
-    pt, _ = expert_paths(env_id, expert_dir)
-    info = {"kind": "expert", "deterministic": False, "file": str(pt), "sha256": file_digest(pt),
+        arrays, stats = collect(env_id, n, seed, policy, progress, desc=f"{env_id} {kind}")
+    pt, _ = expert_paths(env_id, directory)
+    info = {"kind": kind, "deterministic": False, "file": str(pt), "sha256": file_digest(pt),
             **{k: card.get(k) for k in ("env_steps", "seed", "eval_return", "sampled_return", "command")}}
-    prov = {"generator": "expert", "env_id": env_id, "n": n, "seed": seed, "num_envs": NUM_ENVS,
+    prov = {"generator": kind, "env_id": env_id, "n": n, "seed": seed, "num_envs": NUM_ENVS,
             "torch": torch.__version__, **_versions()}
-    return _dataset(env_id, arrays, stats, "expert", info, prov)
+    return _dataset(env_id, arrays, stats, kind, info, prov)
+
+
+def generate_expert(env: str, n: int, seed: int = 0, expert_dir=None, progress: bool = True) -> Dataset:
+    """n transitions of the expert's sampled (not deterministic) actions, as D4RL's expert sets."""
+    return generate_policy(env, n, seed, expert_dir, progress, kind="expert")
+
+
+def generate_medium_expert(env: str, n: int, seed: int = 0, progress: bool = True) -> Dataset:
+    """D4RL's medium-expert: n // 2 medium transitions, then n - n // 2 expert ones, all with rewards.
+    The medium part's last (cut) episode ends with a timeout flag, so the two never merge."""
+    med = generate_policy(env, n // 2, seed, progress=progress, kind="medium")
+    exp = generate_policy(env, n - n // 2, seed, progress=progress, kind="expert")
+    timeouts = med.timeouts.copy()
+    timeouts[-1] |= not med.terminals[-1]
+    arrays = {k: np.concatenate([getattr(med, k), getattr(exp, k)])
+              for k in ("observations", "actions", "rewards", "next_observations", "terminals")}
+    arrays["timeouts"] = np.concatenate([timeouts, exp.timeouts])
+    prov = {"generator": "medium-expert", "env_id": med.env_id, "n": n, "seed": seed,
+            "parts": {"medium": med.provenance, "expert": exp.provenance}}
+    return _dataset(med.env_id, arrays, None, "medium-expert",
+                    {"kind": "medium-expert", "medium": med.policy, "expert": exp.policy}, prov)
+
+
+def generate_medium_replay(env: str) -> Dataset:
+    """The shipped medium policy's replay buffer: every transition its SAC run collected up to the
+    medium checkpoint, in time order (uniform-random warm-up steps first); the last episode is cut."""
+    from pipeline.expert import MEDIUM_DIR
+    from pipeline.replay import replay_buffer
+
+    env_id = resolve_env_id(env)
+    pt, card_path = expert_paths(env_id, MEDIUM_DIR)
+    path = medium_replay_path(env_id)
+    if not path.exists() or not card_path.exists():
+        raise DataError(f"no medium-replay record for {env_id} at {path}: train one with "
+                        f"`combou expert medium --env {short_name(env_id)}`")
+    card = json.loads(card_path.read_text())
+    arrays = replay_buffer(path, env_id)
+    info = {"kind": "medium-replay", "file": str(path), "sha256": file_digest(path), "policy_sha256": file_digest(pt),
+            **{k: card.get(k) for k in ("env_steps", "seed", "eval_return", "sampled_return", "command")}}
+    prov = {"generator": "medium-replay", "env_id": env_id, "n": len(arrays["actions"]), **_versions()}
+    return _dataset(env_id, arrays, None, "medium-replay", info, prov)
+
+
+def medium_replay_path(env: str):
+    from pipeline.expert import MEDIUM_DIR
+
+    return MEDIUM_DIR / f"{short_name(resolve_env_id(env))}-replay.npz"

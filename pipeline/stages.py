@@ -120,13 +120,19 @@ def _training_arrays(L: Dataset, U: Dataset, sources: list[str], target: str, de
 
 # --- stage functions -----------------------------------------------------------------------------
 def compute_dataset(call, inputs, out, ctx, scratch) -> dict:
-    from .generate import generate_expert, generate_random  # gymnasium-heavy; only when generating
+    from . import generate  # gymnasium-heavy; only when generating
 
     c = call.config
     if c["kind"] == "expert":
-        ds = generate_expert(c["env"], c["n"], c["seed"], expert_dir=c.get("expert_dir"), progress=ctx.progress)
+        ds = generate.generate_expert(c["env"], c["n"], c["seed"], expert_dir=c.get("expert_dir"), progress=ctx.progress)
+    elif c["kind"] == "medium":
+        ds = generate.generate_policy(c["env"], c["n"], c["seed"], progress=ctx.progress, kind="medium")
+    elif c["kind"] == "medium-expert":
+        ds = generate.generate_medium_expert(c["env"], c["n"], c["seed"], progress=ctx.progress)
+    elif c["kind"] == "medium-replay":
+        ds = generate.generate_medium_replay(c["env"])
     else:
-        ds = generate_random(c["env"], c["n"], c["seed"], progress=ctx.progress)
+        ds = generate.generate_random(c["env"], c["n"], c["seed"], progress=ctx.progress)
     write_dataset(ds, out / DATA_FILE)
     return ds.summary()
 
@@ -279,25 +285,69 @@ STAGES: dict[str, Stage] = {
 
 
 # --- planning ------------------------------------------------------------------------------------
+GENERATED_SOURCES = ("expert", "random", "medium", "medium-replay", "medium-expert")
+"""Data sources made here (D4RL's kinds); any other source name is a stored dataset id."""
+
+
+def _policy_digest(env_id: str, directory: Optional[Path], what: str, train: str) -> str:
+    pt, _ = expert_paths(env_id, directory)
+    if not pt.exists():
+        raise CombouError(f"no {what} for {env_id} at {pt}: train one with "
+                          f"`combou expert {train} --env {short_name(env_id)}` or use a dataset id")
+    return file_digest(pt)  # another policy is another dataset
+
+
 def generation_call(env_id: str, kind: str, n: int, seed: int, expert_dir: Optional[str] = None) -> StageCall:
-    """Generate n transitions with the random policy or an expert (the shipped one unless `expert_dir`).
-    `combou data generate` and the pipeline share this call, so they share the artifact."""
+    """Generate n transitions with the random policy, an expert (the shipped one unless `expert_dir`),
+    the shipped medium policy, or both (medium-expert); or rebuild the medium policy's replay buffer
+    (medium-replay: always the whole buffer, whatever n; the split draws from it). `combou data
+    generate` and the pipeline share this call, so they share the artifact."""
+    from .expert import MEDIUM_DIR
+
     cfg: dict[str, Any] = {"env": env_id, "kind": kind, "n": n, "seed": seed}
     if kind == "expert":
-        pt, _ = expert_paths(env_id, Path(expert_dir) if expert_dir else None)
-        if not pt.exists():
-            raise CombouError(f"no expert for {env_id} at {pt}: train one with "
-                              f"`combou expert train --env {short_name(env_id)}` or use a dataset id")
-        cfg["expert_sha256"] = file_digest(pt)  # another expert is another dataset
+        cfg["expert_sha256"] = _policy_digest(env_id, Path(expert_dir) if expert_dir else None, "expert", "train")
         if expert_dir:
             cfg["expert_dir"] = str(Path(expert_dir).resolve())
+    elif kind in ("medium", "medium-expert"):
+        cfg["medium_sha256"] = _policy_digest(env_id, MEDIUM_DIR, "medium policy", "medium")
+        if kind == "medium-expert":
+            cfg["expert_sha256"] = _policy_digest(env_id, None, "expert", "train")
+    elif kind == "medium-replay":
+        from .generate import medium_replay_path
+
+        _policy_digest(env_id, MEDIUM_DIR, "medium policy", "medium")
+        path = medium_replay_path(env_id)
+        if not path.exists():
+            raise CombouError(f"no medium-replay record for {env_id} at {path}: "
+                              f"`combou expert medium --env {short_name(env_id)}` writes it")
+        size = medium_replay_size(env_id)
+        if n > size:
+            raise CombouError(f"medium-replay for {env_id} holds {size} transitions (the medium policy's replay "
+                              f"buffer), {n} asked")
+        cfg = {"env": env_id, "kind": kind, "n": size, "replay_sha256": file_digest(path)}
+        return StageCall(DATASET_STAGE, cfg, label=f"{short_name(env_id)}-{kind}-{size}")
+    elif kind != "random":
+        raise CombouError(f"unknown data kind {kind!r}: choose from {', '.join(GENERATED_SOURCES)}")
     return StageCall(DATASET_STAGE, cfg, label=f"{short_name(env_id)}-{kind}-{n}-s{seed}")
 
 
+def medium_replay_size(env_id: str) -> int:
+    """Transitions in the shipped medium-replay record (its card says; the record itself is the check)."""
+    from .expert import MEDIUM_DIR
+
+    _, card = expert_paths(env_id, MEDIUM_DIR)
+    return int(json.loads(card.read_text())["replay"]["transitions"])
+
+
 def dataset_call(source: str, env_id: str, n: int, seed: int, store: ArtifactStore, role: str) -> StageCall:
-    """'expert' / 'random' -> a generation call; anything else is a stored dataset id (checked now)."""
-    if source in ("expert", "random"):
-        return generation_call(env_id, source, n, seed)
+    """A generated source (GENERATED_SOURCES) -> a generation call; anything else is a stored dataset
+    id (checked now)."""
+    if source in GENERATED_SOURCES:
+        try:
+            return generation_call(env_id, source, n, seed)
+        except CombouError as e:
+            raise CombouError(f"data.{role}_source {source} with data.n_{role} {n}: {e}") from None
     art = find_dataset_artifact(store, source)
     info = art.manifest.get("metrics", {})
     if info.get("env_id") not in (None, env_id):

@@ -1,0 +1,161 @@
+"""The report's sweep part: for a grid with sweep axes, the final score against each swept value.
+
+Runs carry their sweep point as `sweep.<key>` tags (the values as `pipeline.sweep.format_value` writes
+them); the grid's parent run holds the definition (param `sweep`), which fixes the order of the axes and
+of their values. Per env this writes `sweep_<env>_<axis>.png` (one line per variant, or per variant and
+value of the other axes, mean ± std over seeds), `sweep_<env>.csv` (the plotted numbers) and a markdown
+table of every point's final score by variant.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from combou_core.variants import VARIANTS
+from pipeline.sweep import format_value, parse_tag_value
+
+Axes = list[tuple[str, list[str]]]
+"""(key, values as tagged) per axis, in the sweep's order."""
+
+CSV_FIELDS = ("env", "point", "variant", "seeds", "final_mean", "final_std", "best_mean", "best_std")
+
+
+def _variant_order(v: str) -> int:
+    return list(VARIANTS).index(v) if v in VARIANTS else 99
+
+
+def numeric(values: list[str]) -> Optional[list[float]]:
+    """The values as numbers if every one is a number (not a bool), else None (a categorical axis)."""
+    parsed = [parse_tag_value(v) for v in values]
+    if all(isinstance(p, (int, float)) and not isinstance(p, bool) for p in parsed):
+        return [float(p) for p in parsed]
+    return None
+
+
+def axes_of(recs, definition: Optional[str]) -> Axes:
+    """The swept keys and their values in the sweep's order: the grid's definition first, then keys
+    and values only older runs of the experiment have (numbers ascending, the rest by name)."""
+    defined: dict = json.loads(definition) if definition else {}
+    keys = [k for k in defined if any(k in r.sweep for r in recs)]
+    keys += sorted({k for r in recs for k in r.sweep} - set(keys))
+    out = []
+    for k in keys:
+        seen = {r.sweep[k] for r in recs if k in r.sweep}
+        order = [format_value(v) for v in defined.get(k, []) if format_value(v) in seen]
+        rest = sorted(seen - set(order))
+        num = numeric(rest)
+        if num is not None:
+            rest = [v for _, v in sorted(zip(num, rest))]
+        out.append((k, order + rest))
+    return out
+
+
+def points(recs, axes: Axes) -> list[str]:
+    """The sweep points the runs hold ('data.n_labeled=1000, ...'), in the sweep's order."""
+    rank = {k: {v: i for i, v in enumerate(vals)} for k, vals in axes}
+    present = {r.point: r.sweep for r in recs}
+    return sorted(present, key=lambda p: [rank[k].get(present[p].get(k), -1) for k, _ in axes])
+
+
+def _stats(rs) -> tuple[float, float, float, float]:
+    fin, best = [r.final for r in rs], [r.best for r in rs]
+    return float(np.mean(fin)), float(np.std(fin)), float(np.mean(best)), float(np.std(best))
+
+
+def overview_markdown(recs, axes: Axes) -> str:
+    """Per env: every sweep point's final score by variant (mean ± std over seeds, seeds in brackets)."""
+    variants = sorted({r.variant for r in recs}, key=_variant_order)
+    described = "; ".join(f"`{k}` = " + ", ".join(v) for k, v in axes)
+    lines = ["## Sweep: final score at every point", "",
+             f"Axes: {described}. Final normalized score, mean ± std over seeds (seeds in brackets).", ""]
+    for e in sorted({r.env for r in recs}):
+        lines += [f"### {e}", "", "| point | " + " | ".join(v.upper() for v in variants) + " |",
+                  "|---|" + "---|" * len(variants)]
+        for p in points([r for r in recs if r.env == e], axes):
+            cells = []
+            for v in variants:
+                rs = [r for r in recs if r.env == e and r.point == p and r.variant == v]
+                cells.append(f"{np.mean([r.final for r in rs]):.1f} ± {np.std([r.final for r in rs]):.1f} ({len(rs)})"
+                             if rs else "—")
+            lines.append(f"| {p} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def sweep_figure(recs, env: str, key: str, axes: Axes):
+    """The figure of final score against `key`'s values on `env`: one line per variant (and per value
+    of the other axes), mean ± std over seeds as a band. The caller saves and closes it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    values = dict(axes)[key]
+    others = [k for k, _ in axes if k != key]
+    num = numeric(values)
+    x_of = {v: (num[i] if num is not None else float(i)) for i, v in enumerate(values)}
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    mine = [r for r in recs if r.env == env and key in r.sweep]
+    for variant in sorted({r.variant for r in mine}, key=_variant_order):
+        rv = [r for r in mine if r.variant == variant]
+        for rest in sorted({tuple(r.sweep.get(k, "") for k in others) for r in rv}):
+            xs, means, stds, ns = [], [], [], []
+            for v in values:
+                rs = [r for r in rv if r.sweep[key] == v and tuple(r.sweep.get(k, "") for k in others) == rest]
+                if rs:
+                    m, s, _, _ = _stats(rs)
+                    xs.append(x_of[v]), means.append(m), stds.append(s), ns.append(len(rs))
+            if not xs:
+                continue
+            desc = VARIANTS[variant].description if variant in VARIANTS else ""
+            label = f"{variant.upper()} {desc}".strip() + "".join(f", {k.rsplit('.', 1)[-1]}={x}" for k, x in zip(others, rest))
+            m, s = np.array(means), np.array(stds)
+            ax.plot(xs, m, marker="o", label=f"{label} (n={min(ns)}-{max(ns)})" if min(ns) != max(ns) else f"{label} (n={ns[0]})")
+            ax.fill_between(xs, m - s, m + s, alpha=0.2)
+    if num is not None and min(num) > 0 and max(num) / min(num) >= 10:
+        ax.set_xscale("log")
+    if num is None:
+        ax.set_xticks(range(len(values)), values)
+    elif len(values) <= 8:
+        ax.set_xticks(num, values)
+    ax.set_xlabel(key)
+    ax.set_ylabel("final normalized score")
+    ax.set_title(f"{env}: final score against {key} (mean ± std over seeds)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def write_sweep(recs, axes: Axes, out: Path) -> tuple[str, list[Path]]:
+    """The overview markdown, and per env the CSV and one figure per axis (paths returned)."""
+    import matplotlib.pyplot as plt
+
+    files = []
+    for e in sorted({r.env for r in recs}):
+        er = [r for r in recs if r.env == e]
+        path = out / f"sweep_{e}.csv"
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CSV_FIELDS + tuple(f"sweep.{k}" for k, _ in axes))
+            w.writeheader()
+            for p in points(er, axes):
+                for v in sorted({r.variant for r in er}, key=_variant_order):
+                    rs = [r for r in er if r.point == p and r.variant == v]
+                    if rs:
+                        fm, fs, bm, bs = _stats(rs)
+                        w.writerow({"env": e, "point": p, "variant": v, "seeds": len(rs), "final_mean": round(fm, 3),
+                                    "final_std": round(fs, 3), "best_mean": round(bm, 3), "best_std": round(bs, 3),
+                                    **{f"sweep.{k}": rs[0].sweep.get(k, "") for k, _ in axes}})
+        files.append(path)
+        for k, _ in axes:
+            fig = sweep_figure(er, e, k, axes)
+            png = out / f"sweep_{e}_{k}.png"
+            fig.savefig(png, dpi=110)
+            plt.close(fig)
+            files.append(png)
+    return overview_markdown(recs, axes), files
