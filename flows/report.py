@@ -325,7 +325,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
     md = table_markdown(name, parent, recs, collapse, axes)
     sweep_files: list[Path] = []
     if axes:
-        overview, sweep_files = write_sweep(recs, axes, out)
+        overview, sweep_files = write_sweep([r for r in recs if r.sweep], axes, out)
         md += "\n" + overview
     (out / "table1.md").write_text(md + "\n")
     with open(out / "runs.csv", "w", newline="") as f:

@@ -82,7 +82,7 @@ def overview_markdown(recs, axes: Axes) -> str:
                 rs = [r for r in recs if r.env == e and r.point == p and r.variant == v]
                 cells.append(f"{np.mean([r.final for r in rs]):.1f} ± {np.std([r.final for r in rs]):.1f} ({len(rs)})"
                              if rs else "—")
-            lines.append(f"| {p} | " + " | ".join(cells) + " |")
+            lines.append(f"| {p or '(no sweep)'} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
 

@@ -145,8 +145,29 @@ def compute_split(call, inputs, out, ctx, scratch) -> dict:
     unl = read_dataset(inputs["unlabeled"].file(DATA_FILE))
     L, U = split_labeled_unlabeled(lab, unl, c["n_labeled"], c["n_unlabeled"], c["seed"])
     write_dataset(L, out / "L.h5")
-    write_dataset(U, out / "U.h5")
-    return {"split/labeled": len(L), "split/unlabeled": len(U)}
+    same_u = _split_with_same_u(ctx.store, call)
+    if same_u is not None:  # U depends only on its source, n_unlabeled and the seed: share the file
+        try:
+            os.link(same_u.file("U.h5"), out / "U.h5")
+        except OSError:  # a file system without hard links
+            same_u = None
+    if same_u is None:
+        write_dataset(U, out / "U.h5")
+    return {"split/labeled": len(L), "split/unlabeled": len(U), "split/u_shared_with": same_u.key if same_u else ""}
+
+
+def _split_with_same_u(store: ArtifactStore, call: StageCall) -> Optional[Artifact]:
+    """A stored split whose U is this call's U (same unlabeled source, n_unlabeled and seed; only L
+    differs, as in an n_labeled sweep), on the same file system; None if there is none."""
+    unl = dict(call.inputs)["unlabeled"].key
+    for art in store.list("split"):
+        m = art.manifest
+        if (m.get("inputs", {}).get("unlabeled") == unl and art.key != call.key
+                and all(m.get("config", {}).get(k) == call.config[k] for k in ("n_unlabeled", "seed"))
+                and art.file("U.h5").exists()):
+            if os.stat(art.file("U.h5")).st_dev == os.stat(store.root).st_dev and store.get("split", art.key):
+                return art
+    return None
 
 
 def _compute_ensemble(target: str, name: str):

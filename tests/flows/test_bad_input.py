@@ -41,6 +41,15 @@ CASES = [
     ("stage-without-force", ["stage", "train_dynamics", "--env", "hopper"], "add --force"),
     ("report-without-grid", ["report", "--name", "nothing"], "no MLflow store"),
     ("env-override-bad", ["grid", "--set", 'env_overrides={"hopper": {"combo.epochs": -3}}'], "ComboConfig.epochs: must be > 0"),
+    ("sweep-unknown-key", ["grid", "--sweep", "data.n_labled=1000,10000"], "--sweep data.n_labled: unknown key 'n_labled'"),
+    ("sweep-bad-value", ["grid", "--sweep", "data.n_labeled=1000,lots"], "--sweep data.n_labeled=lots: DataConfig.n_labeled"),
+    ("sweep-negative-value", ["grid", "--sweep", "combo.cql_weight=1,-5"], "--sweep combo.cql_weight=-5.0: ComboConfig.cql_weight: must be >= 0"),
+    ("sweep-repeated-value", ["grid", "--sweep", "combo.cql_weight=1,1.0"], "value 1.0 given twice"),
+    ("sweep-speed-setting", ["grid", "--sweep", "run.threads=1,2"], "--sweep run.threads: it changes speed"),
+    ("sweep-unknown-dataset", ["grid", "--sweep", "data.unlabeled_source=random,deadbeef"],
+     "sweep point unlabeled_source=deadbeef: dataset 'deadbeef'"),
+    ("sweep-replay-too-small", ["grid", "--sweep", "data.unlabeled_source=random,medium-replay", "--set",
+                                "data.n_unlabeled=50000000"], "sweep point unlabeled_source=medium-replay: data.unlabeled_source"),
 ]
 
 
@@ -75,6 +84,22 @@ def test_unknown_key_in_config_file(empty_home, tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("combo:\n  cql_wieght: 2\n")
     _check(["grid", "--config", str(bad)], "unknown key 'combo.cql_wieght'", empty_home, capsys)
+
+
+def test_bad_sweep_table_in_config_file(empty_home, tmp_path, capsys):
+    bad = tmp_path / "sweep.toml"
+    bad.write_text('[sweep]\n"data.n_labeled" = 1000\n')
+    _check(["grid", "--config", str(bad)], "[sweep] data.n_labeled must be a non-empty list of values, got 1000",
+           empty_home, capsys)
+    bad.write_text('[sweep.combo]\ncql_weight = [1.0, "high"]\n')
+    _check(["grid", "--config", str(bad)], "--sweep combo.cql_weight=high: ComboConfig.cql_weight", empty_home, capsys)
+
+
+def test_sweep_table_outside_a_grid(empty_home, tmp_path, capsys):
+    f = tmp_path / "sweep.toml"
+    f.write_text('[sweep]\n"data.n_labeled" = [1000, 10000]\n')
+    _check(["run", "--env", "hopper", "--variant", "b1", "--config", str(f)],
+           "has a [sweep] table: sweeps run with `combou grid`", empty_home, capsys)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")

@@ -1,0 +1,121 @@
+"""Sweep grids at the smoke profile: stages shared across points run once, MLflow runs carry their
+sweep point (tags, names, the parent's definition), and the report plots final score per swept value."""
+
+import csv
+import os
+from collections import Counter
+
+import pytest
+
+from flows.flows import grid
+from flows.report import collect, records, write_report
+from flows.sweep_report import axes_of, sweep_figure
+from flows.tracking import Tracker
+from pipeline.sweep import load_sweep
+
+
+def _stage_counts(out, how=None):
+    return Counter(s["stage"] for s in out.stages if how is None or s["how"] == how)
+
+
+@pytest.fixture(scope="module")
+def cql_grid(smoke_cfg):
+    # seed 7: no other test trains models for it, so every model stage here is computed by this grid
+    sweep = load_sweep(sweeps=("combo.cql_weight=0.5,2",))
+    return grid(smoke_cfg, ["hopper"], ["b1", "v3"], [7], name="t-sweep-cql", progress=False, sweep=sweep)
+
+
+@pytest.fixture(scope="module")
+def n_grid(smoke_cfg):
+    sweep = load_sweep(sweeps=("data.n_labeled=500,5000",))
+    return grid(smoke_cfg, ["hopper"], ["b1", "v3"], [8], name="t-sweep-n", progress=False, sweep=sweep)
+
+
+def test_a_cql_weight_sweep_computes_data_and_models_once(cql_grid):
+    out = cql_grid
+    assert not out.failed, [r.error for r in out.failed]
+    assert len(out.runs) == 4  # 2 variants x 2 points
+    keys = [s["key"] for s in out.stages]
+    assert len(keys) == len(set(keys))  # each stage call submitted once, however many runs need it
+    assert _stage_counts(out) == {"dataset": 2, "split": 1, "train_dynamics": 2, "train_reward": 1,
+                                  "label_unlabeled": 1, "train_combo": 4, "evaluate": 4}
+    computed = _stage_counts(out, "computed")
+    for stage, n in {"train_dynamics": 2, "train_reward": 1, "label_unlabeled": 1, "train_combo": 4, "evaluate": 4}.items():
+        assert computed[stage] == n, stage
+
+
+def test_an_n_labeled_sweep_shares_the_random_data_and_u(n_grid, home):
+    out = n_grid
+    assert not out.failed, [r.error for r in out.failed]
+    datasets = [s for s in out.stages if s["stage"] == "dataset"]
+    assert sorted(s["label"].split(" [")[0] for s in datasets) == [
+        "hopper-expert-500-s0", "hopper-expert-5000-s0", "hopper-random-20000-s0"]
+    # per point: one split, dynamics on L and on L∪U, one reward model, one labelling
+    assert _stage_counts(out) == {"dataset": 3, "split": 2, "train_dynamics": 4, "train_reward": 2,
+                                  "label_unlabeled": 2, "train_combo": 4, "evaluate": 4}
+    assert _stage_counts(out, "computed")["train_dynamics"] == 4
+    splits = [s for s in out.stages if s["stage"] == "split"]
+    sizes = sorted(int(s["metrics"]["split/labeled"]) for s in splits)
+    assert sizes == [500, 5000]
+    # U depends on neither n_labeled nor L: both splits hold one file (a hard link), not two copies
+    inodes = {os.stat(os.path.join(s["path"], "U.h5")).st_ino for s in splits}
+    assert len(inodes) == 1
+
+
+def test_sweep_runs_are_tagged_and_named_and_the_parent_holds_the_definition(cql_grid):
+    tr = Tracker("t-sweep-cql")
+    runs = tr.client.search_runs([tr.experiment_id], "tags.`combou.role` = 'run'")
+    assert sorted(r.info.run_name for r in runs) == [
+        "hopper-b1-s7-cql_weight=0.5", "hopper-b1-s7-cql_weight=2.0",
+        "hopper-v3-s7-cql_weight=0.5", "hopper-v3-s7-cql_weight=2.0"]
+    for r in runs:
+        w = r.data.tags["sweep.combo.cql_weight"]
+        assert r.info.run_name.endswith(f"cql_weight={w}")
+        assert r.data.params["combo.cql_weight"] == w
+    # the MLflow filter a user types in the UI
+    picked = tr.client.search_runs([tr.experiment_id], "tags.`sweep.combo.cql_weight` = '0.5'")
+    assert sorted(r.data.tags["variant"] for r in picked) == ["b1", "v3"]
+    parent = tr.client.get_run(cql_grid.parent_run_id)
+    assert parent.data.params["sweep"] == '{"combo.cql_weight":[0.5,2.0]}'
+    assert {r.data.tags["mlflow.parentRunId"] for r in runs} == {cql_grid.parent_run_id}
+
+
+def test_a_grid_without_a_sweep_keeps_its_names_and_tags(smoke_cfg, cql_grid):
+    out = grid(smoke_cfg.replace(combo=smoke_cfg.combo.replace(cql_weight=2.0)), ["hopper"], ["b1"], [7],
+               name="t-sweep-cql", progress=False)
+    (run,) = out.runs
+    r = Tracker("t-sweep-cql").client.get_run(run.run_id)
+    assert r.info.run_name == "hopper-b1-s7"
+    assert not [k for k in r.data.tags if k.startswith("sweep.")]
+    assert r.data.tags["combou.identity"] == r.data.tags["artifact.train_combo"]
+    assert "sweep" not in Tracker("t-sweep-cql").client.get_run(out.parent_run_id).data.params
+    # the same model as the sweep's cql_weight=2.0 point: computed once, by the sweep
+    assert {s["how"] for s in out.stages} == {"cached"}
+
+
+def test_the_report_plots_final_score_against_the_swept_value(cql_grid, n_grid, tmp_path):
+    for name, key, log_x in (("t-sweep-cql", "combo.cql_weight", False), ("t-sweep-n", "data.n_labeled", True)):
+        out = tmp_path / name
+        write_report(name, str(out))
+        png = out / f"sweep_hopper_{key}.png"
+        assert png.stat().st_size > 10_000
+        rows = list(csv.DictReader(open(out / "sweep_hopper.csv")))
+        assert sorted((r["variant"], r[f"sweep.{key}"]) for r in rows) == sorted(
+            (v, x) for v in ("b1", "v3") for x in (("0.5", "2.0") if key == "combo.cql_weight" else ("500", "5000")))
+        tr, parent, children = collect(name)
+        recs = [r for r in records(tr, children) if key in r.sweep]
+        axes = axes_of(recs, tr.client.get_run(parent).data.params.get("sweep"))
+        fig = sweep_figure(recs, "hopper", key, axes)
+        ax = fig.axes[0]
+        lines = ax.get_lines()
+        assert [ln.get_label().split()[0] for ln in lines] == ["B1", "V3"]  # one line per variant
+        for ln in lines:
+            variant = ln.get_label().split()[0].lower()
+            finals = {r.sweep[key]: r.final for r in recs if r.variant == variant}
+            expect = [finals[v] for v in dict(axes)[key]]
+            assert list(ln.get_ydata()) == pytest.approx(expect)  # one seed: the mean is the run's final
+        assert (ax.get_xscale() == "log") == log_x  # 500 to 5000 spans a decade; 0.5 to 2 does not
+        table = (out / "table1.md").read_text()
+        assert f"## hopper: {key}=" in table and "## Sweep: final score at every point" in table
+        runs_csv = list(csv.DictReader(open(out / "runs.csv")))
+        assert sum(bool(r[f"sweep.{key}"]) for r in runs_csv) == 4  # (t-sweep-cql also has one unswept run)
