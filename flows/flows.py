@@ -28,8 +28,8 @@ from prefect import flow, task  # noqa: E402
 from prefect.cache_policies import CacheKeyFnPolicy  # noqa: E402
 
 from combou_core.envs import short_name  # noqa: E402
-from combou_core.variants import VARIANTS, VariantSpec  # noqa: E402
 from combou_core.errors import CombouError  # noqa: E402
+from combou_core.variants import VARIANTS, VariantSpec  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
 from pipeline.stages import StageCall, StageContext, plan_run, run_stage  # noqa: E402
 from pipeline.sweep import Sweep, SweepPoint  # noqa: E402

@@ -215,11 +215,6 @@ def load_sweep(files: tuple[str, ...] = (), sweeps: tuple[str, ...] = ()) -> Swe
     return build_sweep(axes)
 
 
-def sweep_points(base: PipelineConfig, files: tuple[str, ...] = (), sweeps: tuple[str, ...] = ()) -> tuple[Sweep, list[SweepPoint]]:
-    sweep = load_sweep(files, sweeps)
-    return sweep, sweep.points(base)
-
-
 def parse_tag_value(text: Optional[str]) -> Any:
     """A `sweep.*` tag back to its value (numbers become numbers, for plotting)."""
     return None if text is None else parse_value(text)
