@@ -30,6 +30,13 @@ SHIPPED_DIR = Path(__file__).parent / "experts"
 MEDIUM_DIR = SHIPPED_DIR / "medium"
 MEDIUM_FRACTION = 1 / 3
 """A medium policy's target: this share of the expert card's (deterministic) return, as D4RL's."""
+MEDIUM_TOLERANCE = 0.02
+"""Medium training stops at a policy within this share of the target (or above it)."""
+MEDIUM_MIN_SPEED = 0.25
+"""A medium policy must move: its mean forward velocity is at least this share of the expert's. On
+the way to hopping, SAC on Hopper passes a policy that stands still for the whole 1000-step episode
+and so collects a third of the expert's return from the alive bonus alone (seen here at 68k steps:
+return 1011, 0.1 m travelled); its data would be one state repeated, not D4RL's medium data."""
 
 # CleanRL's MuJoCo SAC settings (critic lr 1e-3) learn Hopper/Walker2d fastest per env step.
 EXPERT_SAC = OnlineSACConfig(sac=SACConfig(critic_lr=1e-3))
@@ -118,6 +125,29 @@ def train_expert(
     return card
 
 
+def forward_speed(actor: TanhGaussianActor, env_id: str, episodes: int, seed: int) -> float:
+    """Mean forward velocity (the env's info["x_velocity"]) per step over `episodes` episodes of
+    sampled actions."""
+    import gymnasium as gym
+    import numpy as np
+
+    envs = gym.make_vec(env_id, num_envs=episodes, vectorization_mode="sync")
+    try:
+        obs, _ = envs.reset(seed=seed)
+        running = np.ones(episodes, dtype=bool)
+        total, steps = 0.0, 0
+        while running.any():
+            with torch.no_grad():
+                act = actor.act(torch.as_tensor(obs, dtype=torch.float32), deterministic=False).numpy()
+            obs, _, term, trunc, info = envs.step(act)
+            total += float(np.sum(info["x_velocity"] * running))
+            steps += int(running.sum())
+            running &= ~(term | trunc)
+    finally:
+        envs.close()
+    return total / max(steps, 1)
+
+
 def train_medium(
     env: str,
     max_steps: int,
@@ -126,18 +156,25 @@ def train_medium(
     seed: int = 0,
     expert_dir: Optional[Path] = None,
     fraction: float = MEDIUM_FRACTION,
+    tolerance: float = MEDIUM_TOLERANCE,
+    min_speed: float = MEDIUM_MIN_SPEED,
     eval_every: int = 2_000,
     final_eval_episodes: int = 20,
+    sampled_eval_episodes: int = 100,
     log: Callable[[str], None] = print,
     cfg: OnlineSACConfig = EXPERT_SAC,
 ) -> dict:
     """The expert's SAC, stopped near `fraction` of the expert card's return (the target).
 
     Every `eval_every` env steps whose quick evaluation is at least half the target, the actor is
-    evaluated on `final_eval_episodes` episodes; the one nearest the target is saved to `out_dir` with
-    its card and the record of the replay buffer so far (medium-replay). Training stops at the first
-    such evaluation at or above the target, or at `max_steps`; the nearest one seen is kept, so the
-    checkpoint just below the target wins over a jump far past it."""
+    evaluated on `final_eval_episodes` episodes (and with sampled actions, as its data will be, on
+    `sampled_eval_episodes`: a medium policy's returns vary more than an expert's, and the card's
+    sampled return is what its data is checked against). A candidate slower than `min_speed` × the
+    expert's forward velocity is passed over (MEDIUM_MIN_SPEED says why). The one nearest the target
+    is saved to `out_dir` with its card and the record of the replay buffer so far (medium-replay).
+    Training stops at the first candidate within `tolerance` of the target or above it, or at
+    `max_steps`; the nearest one seen is kept, so the checkpoint just below the target wins over a
+    jump far past it."""
     from .replay import record_buffer
 
     env_id = resolve_env_id(env)
@@ -147,6 +184,10 @@ def train_medium(
         raise ExpertError(f"no expert card at {expert_card_path}: the medium target is a share of its return")
     expert_card = json.loads(expert_card_path.read_text())
     target = fraction * expert_card["eval_return"]
+    expert_actor, _ = load_expert(env_id, expert_dir)
+    with torch.random.fork_rng():
+        expert_speed = forward_speed(expert_actor, env_id, 5, seed=777)
+    log(f"{env_id}: target return {target:.1f}, expert forward velocity {expert_speed:.2f}")
     cfg = cfg.replace(total_steps=max_steps, eval_every=eval_every)
     run = OnlineRun(env_id, cfg, seed=seed, checkpoint=checkpoint)
     if run.resumed_from:
@@ -162,20 +203,25 @@ def train_medium(
             continue
         with torch.random.fork_rng():  # card evaluations must not shift the training RNG stream
             full = evaluate(run.agent.actor, env_id, final_eval_episodes, seed=123_456)
-            sampled = evaluate(run.agent.actor, env_id, final_eval_episodes, seed=654_321, deterministic=False)
+            sampled = evaluate(run.agent.actor, env_id, sampled_eval_episodes, seed=654_321, deterministic=False)
+            speed = forward_speed(run.agent.actor, env_id, 5, seed=777)
         gap = abs(full["eval/return"] - target)
-        log(f"  {final_eval_episodes}-episode return {full['eval/return']:.1f}, sampled {sampled['eval/return']:.1f}")
+        log(f"  {final_eval_episodes}-episode return {full['eval/return']:.1f}, sampled {sampled['eval/return']:.1f}, "
+            f"forward velocity {speed:.2f}")
+        if speed < min_speed * expert_speed:
+            continue
         if gap < best_gap:
             best_gap = gap
             card = {
                 "env_id": env_id, "level": "medium", "env_steps": int(rec["step"]), "seed": seed,
-                "target_return": target, "target_fraction": fraction,
+                "target_return": target, "target_fraction": fraction, "target_tolerance": tolerance,
+                "forward_velocity": speed, "expert_forward_velocity": expert_speed, "min_speed_fraction": min_speed,
                 "expert_eval_return": expert_card["eval_return"],
                 "eval_return": full["eval/return"], "eval_return_std": full["eval/return_std"],
                 "eval_normalized_score": full.get("eval/normalized_score"),
                 "eval_episodes": final_eval_episodes, "eval_policy": "deterministic (tanh of mean)",
                 "sampled_return": sampled["eval/return"], "sampled_return_std": sampled["eval/return_std"],
-                "config": cfg.to_dict(),
+                "sampled_episodes": sampled_eval_episodes, "config": cfg.to_dict(),
                 "command": f"combou expert medium --env {name} --max-steps {max_steps} --seed {seed}",
                 "torch": torch.__version__,
             }
@@ -183,6 +229,6 @@ def train_medium(
             card["replay"] = record_buffer(run, out_dir / f"{name}-replay.npz")
             save_expert(run.agent.actor, card, out_dir, name)
             log(f"saved medium policy: return {full['eval/return']:.1f} at step {int(rec['step'])} -> {out_dir / name}.pt")
-        if full["eval/return"] >= target:
+        if full["eval/return"] >= target * (1 - tolerance):
             break
     return card
