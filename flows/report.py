@@ -271,9 +271,10 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
     return "\n".join(lines)
 
 
-def _plot(recs: list[RunRecord], env: str, kind: str, path: Path) -> None:
+def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: tuple[str, ...] = ("",)) -> None:
     """kind "curves": the smoothed evaluation curve (cut where the collapse rule cut it); kind "q":
-    q/push_up against L's discounted return."""
+    q/push_up against L's discounted return. In a sweep grid, one line per variant and sweep point
+    (points in `point_order`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -281,8 +282,9 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     # one line per variant, or per variant and sweep point in a sweep grid
+    rank = {p: i for i, p in enumerate(point_order)}
     groups = sorted({(r.variant, r.point) for r in recs if r.env == env and r.variant in VARIANTS},
-                    key=lambda g: (list(VARIANTS).index(g[0]), g[1]))
+                    key=lambda g: (list(VARIANTS).index(g[0]), rank.get(g[1], len(rank)), g[1]))
     for v, point in groups:
         rs = [r for r in recs if r.env == env and r.variant == v and r.point == point]
         series = [(r.epochs[: r.keep], smooth(r.scores[: r.keep])) if kind == "curves" else r.push_up for r in rs]
@@ -337,7 +339,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
     for e in sorted({r.env for r in recs}):
         for kind in ("curves", "q"):
             png = out / f"{kind}_{e}.png"
-            _plot(recs, e, kind, png)
+            _plot(recs, e, kind, png, tuple(sweep_points(recs, axes)) if axes else ("",))
             pngs.append(png)
     full = md + "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in pngs) + "\n"
     (out / "report.md").write_text(full)

@@ -121,8 +121,9 @@ def sweep_figure(recs, env: str, key: str, axes: Axes):
         ax.set_xscale("log")
     if num is None:
         ax.set_xticks(range(len(values)), values)
-    elif len(values) <= 8:
+    elif len(values) <= 8:  # label the swept values themselves, not a log axis's decades
         ax.set_xticks(num, values)
+        ax.minorticks_off()
     ax.set_xlabel(key)
     ax.set_ylabel("final normalized score")
     ax.set_title(f"{env}: final score against {key} (mean ± std over seeds)")
