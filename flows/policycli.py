@@ -237,18 +237,21 @@ def _from_run(client, run, tmp: Path) -> StoredPolicy:
     tags, run_id = run.data.tags, run.info.run_id
     if tags.get("combou.role") == "grid":
         raise CombouError(f"run {run_id} is a grid's parent run: name one of its child runs (one per env, variant, seed)")
-    key = tags.get("combou.identity") or tags.get("artifact.train_combo")
+    # The policy stage's key: its artifact tag once the run finished, else the run's identity (the key,
+    # plus the sweep point's suffix in a sweep). BC's policy is train_bc's, every other learner's train_combo's.
+    stage = "train_bc" if tags.get("learner") == "bc" else "train_combo"
+    key = tags.get(f"artifact.{stage}") or (tags.get("combou.identity") or "").split("-")[0]
     if not key or not tags.get("env") or not tags.get("variant"):
         raise CombouError(f"run {run_id} is not a COMBOU run (it has no combou.identity, env and variant tags)")
     env_id = resolve_env_id(tags["env"])
-    art = ArtifactStore().get("train_combo", key)
+    art = ArtifactStore().get(stage, key)
     if art is not None:
         policy = art.file("policy.pt")
     elif any(a.path == "models/policy.pt" for a in client.list_artifacts(run_id, "models")):
         policy = Path(client.download_artifacts(run_id, "models/policy.pt", str(tmp)))
     else:
         raise CombouError(f"run {run_id} ({tags['env']}/{tags['variant']}/s{tags.get('seed')}, {run.info.status}) has "
-                          f"no policy yet: its train_combo artifact {key} is not in the store and none is logged to it")
+                          f"no policy yet: its {stage} artifact {key} is not in the store and none is logged to it")
     return StoredPolicy(env_id, tags["variant"], int(tags.get("seed", 0)), policy, run_id)
 
 
@@ -256,7 +259,7 @@ def _from_store(args, env_id: str, variant: str, seed: int) -> StoredPolicy:
     from combou_core.envs import short_name
     from combou_core.variants import VARIANTS
     from pipeline.config import load_config
-    from pipeline.stages import plan_run
+    from pipeline.stages import plan_run, policy_call
     from pipeline.store import ArtifactStore
 
     from .tracking import tracking_uri
@@ -264,8 +267,8 @@ def _from_store(args, env_id: str, variant: str, seed: int) -> StoredPolicy:
     profile = args.profile or "smoke"
     cfg = load_config(profile, tuple(args.config or ()), tuple(args.set or ()))
     store = ArtifactStore()
-    key = plan_run(cfg, env_id, VARIANTS[variant], seed, store)["train_combo"].key
-    art = store.get("train_combo", key)
+    pol = policy_call(plan_run(cfg, env_id, VARIANTS[variant], seed, store))
+    art = store.get(pol.stage, pol.key)
     if art is None:
         env = short_name(env_id)
         raise CombouError(f"no run {env}/{variant}/{seed} in MLflow experiment {args.name!r} ({tracking_uri()}) and no "
