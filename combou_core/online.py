@@ -1,7 +1,8 @@
 """Online SAC in a gymnasium env: trains the expert policies that produce the labeled data.
 
 Checkpoints are taken at episode ends (after `checkpoint_every` steps have passed), and episode k's
-reset seed is a function of (seed, k): a resumed run is the uninterrupted run, step for step.
+reset seed is a function of (seed, k): a resumed run is the uninterrupted run, step for step. A run
+asked to stop (`run(should_stop=...)`, e.g. on a signal) stops at the next episode end, checkpointed.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ class OnlineRun:
         self.history: list[dict[str, float]] = []
         self.train_returns: list[float] = []
         self.resumed_from: Optional[int] = None
+        self.stopped = False  # `run` returned early on `should_stop`
         self._metrics_acc: dict[str, torch.Tensor] = {}
         if self.checkpoint and self.checkpoint.exists():
             self._load(safe_load(self.checkpoint))
@@ -71,7 +73,10 @@ class OnlineRun:
         self.resumed_from = self.step
 
     # --- training ------------------------------------------------------------------------------
-    def run(self, progress: Optional[Callable[[int, int], None]] = None) -> Iterator[dict[str, float]]:
+    def run(self, progress: Optional[Callable[[int, int], None]] = None,
+            should_stop: Optional[Callable[[], bool]] = None) -> Iterator[dict[str, float]]:
+        """Train to `total_steps`, yielding each evaluation. Once `should_stop()` is true, stop at the
+        next episode end (checkpointed, `stopped` set): only there can a resume be exact."""
         cfg = self.cfg
         env = gym.make(self.env_id)
         device = self.buffer.device
@@ -115,9 +120,15 @@ class OnlineRun:
                     self.train_returns.append(ep_return)
                     ep_return = 0.0
                     self.episode += 1
+                    stopping = should_stop is not None and should_stop()
                     if self.checkpoint and self.step >= next_ckpt:
                         next_ckpt += cfg.checkpoint_every
                         self._save()
+                    elif self.checkpoint and stopping:
+                        self._save()
+                    if stopping:
+                        self.stopped = True
+                        return
                     obs, _ = env.reset(seed=episode_seed(self.seed, self.episode))
         finally:
             env.close()

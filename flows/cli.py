@@ -132,6 +132,9 @@ def cmd_stage(args) -> int:
 
 def cmd_report(args) -> int:
     from .report import CollapseRule, write_report
+    from .tracking import mark_stale_runs
+
+    mark_stale_runs()  # a launch killed outright left its runs RUNNING
 
     collapse = None
     if args.drop_after_collapse:
@@ -146,7 +149,9 @@ def cmd_report(args) -> int:
 
 def cmd_ui(args) -> int:
     from .servers import mlflow_ui
+    from .tracking import mark_stale_runs
 
+    mark_stale_runs()  # a launch killed outright left its runs RUNNING: the UI shows them KILLED
     return mlflow_ui(args.host, args.port)
 
 
@@ -210,10 +215,17 @@ def main(argv: Optional[list[str]] = None) -> int:
         logging.getLogger(noisy).setLevel(logging.WARNING)
     parser = build_parser()
     args = parser.parse_args(argv)
-    # grid/run/stage: SIGINT and SIGTERM end the launch and every process it started (flows/lifecycle.py)
-    stops = lifecycle.stop_on_signals() if args.command in lifecycle.COMMANDS else contextlib.nullcontext()
+    # grid/run/stage: SIGINT and SIGTERM end the launch and every process it started; expert train:
+    # they stop it at its next checkpoint (flows/lifecycle.py)
+    if args.command in lifecycle.COMMANDS:
+        stops = lifecycle.stop_on_signals()
+    elif (args.command, getattr(args, f"{args.command}_command", None)) in lifecycle.CHECKPOINTING_COMMANDS:
+        stops = lifecycle.stop_at_checkpoint()
+    else:
+        stops = contextlib.nullcontext()
     try:
-        with stops:
+        with stops as stop:
+            args.stop = stop  # a lifecycle.StopRequest for the commands that checkpoint on a signal
             return int(args.func(args) or 0)
     except CombouError as e:
         print(f"error: {e}", file=sys.stderr)

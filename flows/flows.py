@@ -34,7 +34,7 @@ from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 from . import lifecycle  # noqa: E402
 from .locks import ProcessSafeLockManager  # noqa: E402
 from .servers import flow_api_server  # noqa: E402
-from .tracking import EpochLogger, Tracker, tracking_uri  # noqa: E402
+from .tracking import EpochLogger, Tracker, mark_stale_runs, tracking_uri  # noqa: E402
 
 log = logging.getLogger("combou")
 
@@ -61,7 +61,7 @@ def _stage_cache_key(task_ctx, params: dict) -> Optional[str]:
 @task(persist_result=True, result_serializer="json", cache_expiration=None)
 def stage_task(call: StageCall, settings: dict) -> dict:
     """Run one stage in whatever worker the task runner chose (thread, process, Dask or Ray worker)."""
-    lifecycle.stage_setup()
+    lifecycle.stage_setup(settings["launcher_pid"])
     tracker_logger = None
     if settings.get("run_id"):
         tracker_logger = EpochLogger(settings["tracking_uri"], settings["experiment"], settings["run_id"])
@@ -168,6 +168,7 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
     store = ArtifactStore()
     plans = {(e, v, int(s)): plan_run(cfg, e, VARIANTS[v], int(s), store) for e, v, s in runs}
     tracker = Tracker(name)
+    mark_stale_runs(tracker.uri)  # the runs of a launch killed outright (SIGKILL) are not left RUNNING
     envs = sorted({k[0] for k in plans})
     variants = sorted({k[1] for k in plans})
     seeds = sorted({k[2] for k in plans})
@@ -175,7 +176,7 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
         "profile": cfg.profile, "envs": ",".join(envs), "variants": ",".join(variants),
         "seeds": ",".join(map(str, seeds)), "combou.home": home})
     base = {"home": home, "device": cfg.run.device, "threads": cfg.run.threads, "tracking_uri": tracker.uri,
-            "experiment": name, "progress": progress}
+            "experiment": name, "progress": progress, "launcher_pid": os.getpid()}
     children: dict[tuple, str] = {}
     for (env, variant, seed), calls in plans.items():
         spec: VariantSpec = VARIANTS[variant]
@@ -232,8 +233,9 @@ def _finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: 
     if failed:
         first = failed[0]
         err = f"{first.stage} {first.label}: {_state_error(futures[first.key].state)}"
-        tracker.set_tag(run_id, "combou.error", err[:5000])
-        tracker.finish(run_id, "FAILED")
+        with tracker.exclusive():  # a concurrent launch of the same grid may tag this run too
+            tracker.set_tag(run_id, "combou.error", err[:5000])
+            tracker.finish(run_id, "FAILED")
         return RunOutcome(env, variant, seed, run_id, "FAILED", error=err)
     with tracker.exclusive():  # a concurrent launch of the same grid finishes this run too
         return _log_finished_run(tracker, run_id, calls, run)
@@ -272,7 +274,8 @@ def stage_flow(calls: list, force_keys: list[str], progress: bool = True) -> lis
     lifecycle.arm()
     logger = log  # plain logging: one line per stage, whatever Prefect's own log level
     home = str(combou_home())
-    base = {"home": home, "device": "cpu", "threads": 1, "progress": progress, "run_id": None}
+    base = {"home": home, "device": "cpu", "threads": 1, "progress": progress, "run_id": None,
+            "launcher_pid": os.getpid()}
     out, futures = [], {}
     for top in calls:
         for c in top.walk():

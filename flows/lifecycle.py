@@ -2,9 +2,10 @@
 
 `combou grid`, `run` and `stage` run under `stop_on_signals()`. The first SIGINT or SIGTERM then, in
 the launcher's main thread, whatever the flow was doing:
-  1. prints one line on stderr: what arrived and how to resume;
+  1. prints one line on stderr: what arrived and how to resume (and nothing more: `_quiet_stderr`);
   2. ends every process the launch started but the Prefect API server (process-pool workers, a local
-     Dask cluster's workers, after telling its nannies not to restart them): SIGTERM, then SIGKILL
+     Dask cluster's workers, after telling its nannies not to restart them, a local Ray instance's
+     processes): SIGTERM, then SIGKILL
      after STOP_GRACE_S (COMBOU_STOP_GRACE_S, default 5 s); more sweeps end what started meanwhile;
   3. marks the launch's unfinished MLflow runs (the grid's parent run and its child runs) KILLED;
   4. stops the Prefect API server, then whatever is left;
@@ -18,6 +19,16 @@ place once complete (`pipeline.store`), so a stopped stage leaves none; its chec
 COMBOU_HOME/scratch/<stage>/<key>/ (COMBO writes one every `combo.checkpoint_every` epochs), and a
 rerun of the same command reuses every finished artifact, resumes from those checkpoints and continues
 the KILLED MLflow child runs.
+
+These launches first start their reaper (`flows/reaper.py`), a small process of its own that ends
+whatever the launch started if the launcher exits without stopping it (SIGKILL): every runner's
+processes are covered, Ray's included, whose dashboard agent would otherwise linger ~65 s.
+
+`combou expert train` runs in one process and can checkpoint where it stands, so it runs under
+`stop_at_checkpoint()` instead: the first SIGINT or SIGTERM prints one line and asks the training loop
+to stop at its next episode end, where it checkpoints (the only point a resume is exact); the command
+then exits 130 / 143. A second signal, or STOP_TIMEOUT_S without the loop stopping, exits at once (the
+previous checkpoint stands); either way whatever process it started is ended first.
 
 Process-pool workers run `worker_init`: they ignore SIGINT (a Ctrl-C at a terminal reaches the whole
 foreground process group; the launcher ends its workers itself), exit at once on SIGTERM, and watch
@@ -39,6 +50,7 @@ import time
 from typing import Iterator, Optional
 
 COMMANDS = ("grid", "run", "stage")  # the CLI commands that run under `stop_on_signals`
+CHECKPOINTING_COMMANDS = (("expert", "train"),)  # and those under `stop_at_checkpoint`
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 STOP_GRACE_S = float(os.environ.get("COMBOU_STOP_GRACE_S", "5"))
 STOP_TIMEOUT_S = float(os.environ.get("COMBOU_STOP_TIMEOUT_S", "30"))
@@ -69,16 +81,118 @@ def stop_on_signals() -> Iterator[None]:
 
     before = {s: signal.getsignal(s) for s in SIGNALS}
     _active, _stopping, _hint_line = True, None, _hint()
+    reaper = _start_reaper()
     arm()
     try:
         yield
     finally:
         _active = False
+        _dismiss(reaper)
         with _lock:
             _runs.clear()
             _seen.clear()
         for s, h in before.items():
             signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
+class StopRequest:
+    """Set by the first SIGINT or SIGTERM under `stop_at_checkpoint`: true once a stop is asked for."""
+
+    def __init__(self) -> None:
+        self.signum: Optional[int] = None
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+    __bool__ = __call__
+
+
+@contextlib.contextmanager
+def stop_at_checkpoint() -> Iterator[StopRequest]:
+    """Run the block with SIGINT and SIGTERM asking it to stop at its next checkpoint (the module
+    docstring); the caller checks the request it is given and exits with `exit_code(request.signum)`.
+    Main thread only; elsewhere the request is never set. The previous handlers are back afterwards."""
+    request = StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+    import psutil  # noqa: F401 - imported now, not in the handler
+
+    def on_signal(signum, frame):
+        if request.signum is not None:  # a second signal: at once
+            try:
+                _kill(_tree(), signal.SIGKILL)
+            finally:
+                _exit(exit_code(request.signum))
+        request.signum = signum
+        name = signal.Signals(signum).name
+        again = " (Ctrl-C again stops at once, without it)" if signum == signal.SIGINT else ""
+        _write(f"error: {name} received, stopping at the next checkpoint{again}; rerun the same command to "
+               f"resume\n")
+        timer = threading.Timer(STOP_TIMEOUT_S, _overdue, args=(signum,))
+        timer.daemon = True
+        timer.start()
+
+    before = {s: signal.signal(s, on_signal) for s in SIGNALS}
+    try:
+        yield request
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+        if request:
+            _terminate(_tree(), STOP_GRACE_S)
+        with _lock:
+            _seen.clear()
+
+
+def _overdue(signum: int) -> None:
+    _write(f"error: not stopped {STOP_TIMEOUT_S:g} s after {signal.Signals(signum).name}: exiting; the previous "
+           f"checkpoint stands\n")
+    _terminate(_tree(), 1.0)
+    _exit(exit_code(signum))
+
+
+_reaper_pid: Optional[int] = None
+
+
+def _start_reaper():
+    """The launch's reaper (flows/reaper.py), in its own session; its stdin is our pipe to dismiss it.
+    The launch's mark goes into the environment first, for every process started from now on; only
+    while this is the one thread (as in the CLI, before Prefect or MLflow is imported): a thread that
+    read os.environ meanwhile could fail (issue 14's start-up race)."""
+    global _reaper_pid
+    import subprocess
+    from pathlib import Path
+
+    import psutil
+
+    mark = f"{os.getpid()}:{psutil.Process().create_time():.2f}"
+    if threading.active_count() == 1:
+        os.environ["COMBOU_LAUNCH"] = mark
+    try:
+        proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("reaper.py")), str(os.getpid()), mark],
+                                stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, start_new_session=True)
+    except OSError as e:
+        _write(f"warning: no reaper for this launch ({e}); a SIGKILL may leave processes behind\n")
+        return None
+    _reaper_pid = proc.pid
+    return proc
+
+
+def _dismiss(reaper) -> None:
+    """The launch ended by itself, its processes stopped: the reaper exits without reaping. The mark
+    leaves the environment if it can safely (one thread)."""
+    global _reaper_pid
+    if threading.active_count() == 1:
+        os.environ.pop("COMBOU_LAUNCH", None)
+    if reaper is None:
+        return
+    with contextlib.suppress(OSError, ValueError):
+        reaper.stdin.write(b"done")
+        reaper.stdin.close()
+    with contextlib.suppress(Exception):
+        reaper.wait(5)
+    _reaper_pid = None
 
 
 def arm() -> None:
@@ -125,6 +239,7 @@ def _on_signal(signum, frame) -> None:
         name = signal.Signals(signum).name
         again = " (Ctrl-C again stops at once)" if signum == signal.SIGINT else ""
         _write(f"error: {name} received, stopping{again}; {_hint_line}\n")
+        _quiet_stderr()
         worker = threading.Thread(target=_shutdown, name="combou-stop", daemon=True)
         worker.start()
         worker.join(STOP_TIMEOUT_S)  # a lock wait: a second signal still runs its handler meanwhile
@@ -132,6 +247,17 @@ def _on_signal(signum, frame) -> None:
             _kill(_tree(), signal.SIGKILL)
     finally:
         _exit(exit_code(signum))
+
+
+def _quiet_stderr() -> None:
+    """Nothing more from this process on stderr once the stop is announced: what we end on purpose
+    makes the threads here complain (Ray's core worker about the tasks it loses, Prefect's about its
+    API server), and the line above is what the user needs. Processes started earlier keep their own
+    stderr (the reaper's line, a worker's)."""
+    with contextlib.suppress(OSError):
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 2)
+        os.close(null)
 
 
 def _shutdown() -> None:
@@ -217,10 +343,10 @@ def _tree() -> list:
     for pid in _pids_of(_api_server()):
         with contextlib.suppress(psutil.Error):
             _seen.setdefault(pid, psutil.Process(pid).create_time())
-    skip = _resource_tracker_pid()
+    skip = (_resource_tracker_pid(), _reaper_pid)  # both end by themselves once we have exited
     out = []
     for pid, created in list(_seen.items()):
-        if pid == skip:
+        if pid in skip:
             continue
         with contextlib.suppress(psutil.Error):
             p = psutil.Process(pid)
@@ -291,31 +417,35 @@ def _exit(code: int) -> None:
 
 
 # --- workers --------------------------------------------------------------------------------------
-def stage_setup() -> None:
-    """What every stage needs in whatever worker runs it (`stage_task` calls it first): a thread lock
-    for the progress bars. tqdm's default one holds a multiprocessing RLock, a named semaphore that a
-    worker stopped by a signal leaves to multiprocessing's resource tracker, which removes it with a
-    warning on stderr after the launch's last line. A stage's bars are written from threads of one
-    process, never across processes."""
+def stage_setup(launcher_pid: int) -> None:
+    """What every stage needs in whatever worker runs it (`stage_task` calls it first):
+    - in a worker process (a process pool's, a Dask or Ray worker), the stages' own log lines
+      ("resuming from epoch N") on stderr, as the launcher shows them: such a worker has no handler
+      for them, or drops INFO (the launcher's own logging is the CLI's, left alone);
+    - a thread lock for the progress bars. tqdm's default one holds a multiprocessing RLock, a named
+      semaphore that a worker stopped by a signal leaves to multiprocessing's resource tracker, which
+      removes it with a warning on stderr after the launch's last line. A stage's bars are written
+      from threads of one process, never across processes."""
+    import logging
+
     from tqdm import tqdm
 
+    log = logging.getLogger("combou")
+    if os.getpid() != launcher_pid and not log.handlers and (
+            not log.hasHandlers() or log.getEffectiveLevel() > logging.INFO):
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(handler)
+        log.setLevel(logging.INFO)
+        log.propagate = False
     if not hasattr(tqdm, "_lock"):
         tqdm.set_lock(threading.RLock())
 
 
 def worker_init(launcher_pid: int) -> None:
     """Initializer of every process-pool worker (`flows.runners`): see the module docstring."""
-    import logging
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _worker_exit)
-    log = logging.getLogger("combou")  # the stages' own lines ("resuming from epoch N"), as the launcher's
-    if not log.handlers:
-        handler = logging.StreamHandler()
-        handler.setFormatter(logging.Formatter("%(message)s"))
-        log.addHandler(handler)
-        log.setLevel(logging.INFO)
-        log.propagate = False
     threading.Thread(target=_watch_launcher, args=(launcher_pid,), name="combou-watch-launcher",
                      daemon=True).start()
 

@@ -8,6 +8,7 @@ Commands that make a dataset print its id (the artifact key) as the last line of
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -64,6 +65,8 @@ def register(subparsers) -> None:
     t.add_argument("--steps", type=_positive_int, default=1_000_000)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", type=Path, default=expert_mod.SHIPPED_DIR, help="output directory (default: shipped)")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override the SAC settings, e.g. start_steps=1000 or sac.batch_size=128")
     t.set_defaults(func=cmd_expert_train)
 
 
@@ -153,10 +156,19 @@ def cmd_show(args) -> int:
 
 def cmd_expert_train(args) -> int:
     env_id = resolve_env_id(args.env)
+    cfg = expert_mod.expert_config(tuple(args.set or ()))
     store = ArtifactStore()
-    # The checkpoint lives in the store's scratch space, so a killed run resumes where it stopped.
-    ckpt = store.scratch_dir("expert", f"{short_name(env_id)}-s{args.seed}") / "checkpoint.pt"
-    card = expert_mod.train_expert(env_id, args.steps, Path(args.out), ckpt, seed=args.seed)
+    # The checkpoint lives in the store's scratch space, so a stopped or killed run resumes where it
+    # stopped; other settings than the default ones train (and resume) apart.
+    sets = expert_mod.config_overrides(cfg)
+    key = f"{short_name(env_id)}-s{args.seed}" + (f"-{hashlib.sha256(' '.join(sets).encode()).hexdigest()[:10]}"
+                                                   if sets else "")
+    ckpt = store.scratch_dir("expert", key) / "checkpoint.pt"
+    stop = getattr(args, "stop", None)  # set by SIGINT / SIGTERM under the main CLI
+    card = expert_mod.train_expert(env_id, args.steps, Path(args.out), ckpt, seed=args.seed, cfg=cfg,
+                                   should_stop=stop)
+    if stop:
+        return 128 + stop.signum
     if card:
         print(f"expert {env_id}: eval return {card['eval_return']:.1f}, sampled return "
               f"{card['sampled_return']:.1f} -> {Path(args.out) / short_name(env_id)}.pt")

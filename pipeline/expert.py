@@ -2,6 +2,10 @@
 
 Shipped experts live in `pipeline/experts/<env>.pt` + `<env>.json`. The card records the training
 config, the command that made it, env steps, and the evaluated return and normalized score.
+
+`combou expert train --set KEY=VALUE` overrides EXPERT_SAC's fields (`start_steps=1000`,
+`sac.batch_size=128`, ...). A SIGINT or SIGTERM stops the training at the next episode end, with a
+checkpoint there (`flows.lifecycle.stop_at_checkpoint`); the same command resumes it.
 """
 
 from __future__ import annotations
@@ -9,14 +13,15 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import time
 from pathlib import Path
 from typing import Callable, Optional
 
 import torch
 
 from combou_core.checkpoint import atomic_save, safe_load
+from combou_core.config import ConfigError, OnlineSACConfig, SACConfig
 from combou_core.errors import CombouError
-from combou_core.config import OnlineSACConfig, SACConfig
 from combou_core.envs import env_spec, resolve_env_id, short_name
 from combou_core.evaluation import evaluate
 from combou_core.nets import TanhGaussianActor
@@ -65,6 +70,34 @@ def load_expert(env: str, directory: Optional[Path] = None) -> tuple[TanhGaussia
     return actor, card
 
 
+def expert_config(overrides: tuple[str, ...] = (), base: OnlineSACConfig = EXPERT_SAC) -> OnlineSACConfig:
+    """`base` with `--set KEY=VALUE` overrides (keys as in the card's config: `start_steps`,
+    `sac.actor_hidden`, ...), validated before anything runs."""
+    from pipeline.config import check_types, parse_value, set_path
+
+    d = base.to_dict()
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. start_steps=1000")
+        k, v = item.split("=", 1)
+        if k.strip() == "total_steps":
+            raise ConfigError("--set total_steps: use --steps")
+        set_path(d, k.strip(), parse_value(v.strip()))
+    try:
+        return check_types(OnlineSACConfig.from_dict(d))
+    except TypeError as e:
+        raise ConfigError(f"config: {e}") from None
+
+
+def config_overrides(cfg: OnlineSACConfig, base: OnlineSACConfig = EXPERT_SAC) -> list[str]:
+    """The `--set` items that make `cfg` from `base` (total_steps aside: that is --steps)."""
+    from pipeline.config import flatten
+
+    mine, theirs = flatten(cfg.to_dict()), flatten(base.to_dict())
+    return [f"{k}={json.dumps(v, separators=(',', ':'))}" for k, v in sorted(mine.items())
+            if k != "total_steps" and v != theirs.get(k)]
+
+
 def train_expert(
     env: str,
     steps: int,
@@ -74,20 +107,25 @@ def train_expert(
     final_eval_episodes: int = 20,
     log: Callable[[str], None] = print,
     cfg: OnlineSACConfig = EXPERT_SAC,
+    should_stop: Optional[Callable[[], bool]] = None,
 ) -> dict:
     """Train (resuming from `checkpoint` if present). After each evaluation that beats the best so
     far, the actor is re-evaluated on `final_eval_episodes` episodes and saved to `out_dir` with its card:
-    a run stopped at any time leaves its best expert so far."""
+    a run stopped at any time leaves its best expert so far. Once `should_stop()` is true, training
+    stops at the next episode end, checkpointed there."""
     env_id = resolve_env_id(env)
     cfg = cfg.replace(total_steps=steps)
     run = OnlineRun(env_id, cfg, seed=seed, checkpoint=checkpoint)
+    sets = "".join(f" --set {item}" for item in config_overrides(cfg))
     if run.resumed_from:
         log(f"resuming {env_id} expert from step {run.resumed_from}")
     name = short_name(env_id)
     card_path = out_dir / f"{name}.json"
     best = json.loads(card_path.read_text())["eval_return"] if card_path.exists() and run.resumed_from else -float("inf")
     card: dict = {}
-    for rec in run.run():
+    hold = int(os.environ.get("COMBOU_HOLD_AFTER_STEP", "0"))
+    progress = _hold_at(hold, checkpoint.parent, should_stop) if hold else None
+    for rec in run.run(progress, should_stop):
         log(f"{env_id} step {int(rec['step'])}: eval return {rec['eval/return']:.1f} "
             f"(normalized {rec.get('eval/normalized_score', float('nan')):.1f}), train return {rec['train/return']:.1f}")
         if rec["eval/return"] > best:
@@ -103,9 +141,23 @@ def train_expert(
                     "eval_episodes": final_eval_episodes, "eval_policy": "deterministic (tanh of mean)",
                     "sampled_return": sampled["eval/return"], "sampled_return_std": sampled["eval/return_std"],
                     "config": cfg.to_dict(),
-                    "command": f"combou expert train --env {name} --steps {steps} --seed {seed}",
+                    "command": f"combou expert train --env {name} --steps {steps} --seed {seed}{sets}",
                     "torch": torch.__version__,
                 }
                 save_expert(run.agent.actor, card, out_dir, name)
                 log(f"saved expert: return {best:.1f} over {final_eval_episodes} episodes -> {out_dir / name}.pt")
+    if run.stopped:
+        log(f"stopped at step {run.step}, checkpointed in {checkpoint}; rerun the same command to resume")
     return card
+
+
+def _hold_at(step: int, where: Path, should_stop: Optional[Callable[[], bool]]) -> Callable[[int, int], None]:
+    """A test hook (COMBOU_HOLD_AFTER_STEP=N, as pipeline.stages' COMBOU_HOLD_AFTER_EPOCH): after env
+    step N, write `held` beside the checkpoint and wait until a stop is asked for, so signal tests
+    stop the training at a point they choose instead of after a sleep."""
+    def progress(done: int, total: int) -> None:
+        if done == step:
+            (where / "held").write_text(str(os.getpid()))
+            while not (should_stop and should_stop()):
+                time.sleep(0.05)
+    return progress

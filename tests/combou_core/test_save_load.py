@@ -202,6 +202,32 @@ def test_online_run_resume_equals_the_uninterrupted_run(tmp_path):
         assert torch.equal(v, resumed.agent.state_dict()[k]), k
 
 
+def test_online_run_asked_to_stop_checkpoints_at_the_episode_end_and_resumes_exactly(tmp_path):
+    # No periodic checkpoint before the end (checkpoint_every > total_steps): the one resumed from is
+    # the one taken because a stop was asked for, at step 250, at the end of the episode it was in.
+    cfg = OnlineSACConfig(sac=SACConfig(actor_hidden=(16, 16), critic_hidden=(16, 16), batch_size=32),
+                          total_steps=600, start_steps=100, checkpoint_every=10_000, eval_every=300,
+                          eval_episodes=1)
+    straight = OnlineRun(PENDULUM, cfg, seed=4)
+    list(straight.run())
+
+    ckpt = tmp_path / "online.pt"
+    stopped = OnlineRun(PENDULUM, cfg, seed=4, checkpoint=ckpt)
+    asked = []
+    list(stopped.run(progress=lambda step, total: asked.append(step) if step == 250 else None,
+                     should_stop=lambda: bool(asked)))
+    assert stopped.stopped and 250 <= stopped.step < cfg.total_steps and ckpt.exists()
+    assert stopped.episode == len(stopped.train_returns)  # at an episode end
+    resumed = OnlineRun(PENDULUM, cfg, seed=4, checkpoint=ckpt)
+    assert resumed.resumed_from == stopped.step
+    list(resumed.run())
+    assert not resumed.stopped
+    assert without_timings(resumed.history) == without_timings(straight.history)
+    assert resumed.train_returns == straight.train_returns
+    for k, v in straight.agent.state_dict().items():
+        assert torch.equal(v, resumed.agent.state_dict()[k]), k
+
+
 def test_train_ensemble_resumes_a_checkpoint_with_the_older_optimizer_layout(tmp_path):
     """A checkpoint whose Adam state has one param group (before the decay moved into the optimizer)
     resumes the model and its epoch, with a warning that Adam's moments restart."""

@@ -1,5 +1,6 @@
-"""What a signal to a launch does (flows/lifecycle.py), for the local and process runners, and what a
-rerun does afterwards; and `combou ui` under SIGTERM.
+"""What a signal to a launch does (flows/lifecycle.py), for every runner (local, process, and dask and
+ray where their extras are installed), and what a rerun does afterwards; `combou expert train` under
+SIGINT and SIGTERM; `combou ui` under SIGTERM.
 
 Per runner, one home goes through the life of a preempted job: a smoke grid is held mid-COMBO
 (COMBOU_HOLD_AFTER_EPOCH) after epoch 2 and gets SIGINT; the same command, relaunched, resumes from
@@ -8,7 +9,8 @@ epoch 4 and gets SIGKILL; the last relaunch resumes from epoch 4 and finishes. F
 launch exits within a bound (130 / 143 with one line saying how to resume, or killed), no process of
 its tree (collected, by pid and create time, before the signal) runs afterwards, no partial artifact
 is in the store, the checkpoint is on disk, the MLflow runs are KILLED (SIGINT, SIGTERM; RUNNING after
-SIGKILL, when no handler runs), and the next launch resumes from that checkpoint. The last one exits 0
+SIGKILL, when no handler runs, until the next launch marks them KILLED: their owner is gone), and the
+next launch resumes from that checkpoint. The last one exits 0
 with the metrics and history of an uninterrupted run, one MLflow child run with each epoch logged once.
 A chain, not one home per signal: 4 launches per runner instead of 6 (each costs ~15 s of start-up on a
 loaded 2-core machine), and every resume after a signal is still checked.
@@ -41,6 +43,7 @@ PHASES = ((signal.SIGINT, 2), (signal.SIGTERM, 3), (signal.SIGKILL, 4))  # signa
 GRID = ["-m", "flows.cli", "grid", "--envs", "hopper", "--variants", "b1", "--seeds", "0", "--quiet"] + [
     a for kv in (f"combo.epochs={EPOCHS}", "combo.steps_per_epoch=20", "data.n_labeled=1000", "data.n_unlabeled=2000",
                  "dynamics.max_epochs=2", "reward.max_epochs=2") for a in ("--set", kv)]
+RUNNERS = ("local", "process", "dask", "ray")  # dask and ray: where their extras are installed
 UPSTREAM = ("dataset", "split", "train_dynamics", "train_reward")
 LAUNCH_S = 600  # start-up and COMBO up to the hold, or a whole rerun, on a loaded machine
 STOP_S = 60  # from the signal to the launcher's exit (flows.lifecycle bounds it by 30 s)
@@ -184,10 +187,12 @@ def interrupted_launch(home: Path, cmd: list[str], sig: signal.Signals, hold: in
     return seen
 
 
-@pytest.fixture(scope="module", params=["local", "process"])
+@pytest.fixture(scope="module", params=RUNNERS)
 def chain(request, reference, tmp_path_factory) -> dict:
     """SIGINT, SIGTERM, SIGKILL and a last relaunch, in one home, with one runner."""
     runner = request.param
+    if runner in ("dask", "ray"):  # the extras: pip install -e .[dask] / .[ray]
+        pytest.importorskip(f"prefect_{runner}")
     root = tmp_path_factory.mktemp(f"chain-{runner}")
     home = root / "home"
     for stage in UPSTREAM:
@@ -215,8 +220,10 @@ def test_signal_mid_combo_ends_the_launch_and_the_next_launch_resumes(chain, sig
     assert "error" not in seen, seen["error"]
     names = seen["names"]
     assert any("uvicorn" in n and "prefect" in n for n in names), names  # the embedded Prefect API server
-    if chain["runner"] == "process":
-        assert any("multiprocessing" in n and "spawn" in n for n in names), names  # a pool worker
+    if chain["runner"] in ("process", "dask"):  # a pool worker, a local Dask cluster's worker
+        assert any("multiprocessing" in n and "spawn" in n for n in names), names
+    if chain["runner"] == "ray":
+        assert any("raylet" in n for n in names), names  # the local Ray instance
     assert seen["stopped_s"] < STOP_S, f"still running {STOP_S} s after {sig.name}"
     assert not seen["left"], f"left running after {sig.name}: {seen['left']}"
     err = seen["stderr"]
@@ -235,9 +242,12 @@ def test_signal_mid_combo_ends_the_launch_and_the_next_launch_resumes(chain, sig
     status = "RUNNING" if sig == signal.SIGKILL else "KILLED"  # no handler runs on SIGKILL
     # The child run (one, continued by each launch) and this launch's parent run, the newest.
     assert seen["statuses"]["run"] == [status] and seen["statuses"]["grid"][-1] == status, seen["statuses"]
-    # The relaunch of the same command resumed from this launch's checkpoint.
-    assert f"train_combo hopper/b1/s0: resuming from epoch {seen['hold']}" in seen["next_stderr"], \
-        seen["next_stderr"][-3000:]
+    # The relaunch of the same command resumed from this launch's checkpoint, and marked the runs this
+    # launch left RUNNING (its parent run, the child run) KILLED: their owner is gone.
+    nxt = seen["next_stderr"]
+    assert f"train_combo hopper/b1/s0: resuming from epoch {seen['hold']}" in nxt, nxt[-3000:]
+    assert ("MLflow: 2 RUNNING run(s) of a launch that is gone marked KILLED" in nxt) == (sig == signal.SIGKILL), \
+        nxt[-3000:]
 
 
 def test_last_relaunch_ends_with_the_metrics_of_an_uninterrupted_run(chain, reference):
@@ -251,9 +261,109 @@ def test_last_relaunch_ends_with_the_metrics_of_an_uninterrupted_run(chain, refe
     runs = mlflow_runs(home)
     [child] = runs["run"]  # continued by every launch, never duplicated
     assert child.info.status == "FINISHED"
-    assert sorted(r.info.status for r in runs["grid"]) == ["FINISHED", "KILLED", "KILLED", "RUNNING"]
+    # SIGINT and SIGTERM: marked by the launch itself; SIGKILL: by the next launch.
+    assert sorted(r.info.status for r in runs["grid"]) == ["FINISHED", "KILLED", "KILLED", "KILLED"]
     history = mlflow_client(home).get_metric_history(child.info.run_id, "eval/normalized_score")
     assert sorted(m.step for m in history) == list(range(1, EPOCHS + 1))
+
+
+# --- combou expert train ----------------------------------------------------------------------------
+# A tiny SAC (3000 env steps, 32x32 nets): learning starts at step 500, evaluations every 1000 steps.
+# No periodic checkpoint (checkpoint_every past the end): the one a relaunch resumes from is the one
+# written on the signal.
+EXPERT = ["-m", "flows.cli", "expert", "train", "--env", "hopper", "--steps", "3000"] + [
+    a for kv in ("start_steps=500", "eval_every=1000", "eval_episodes=2", "checkpoint_every=100000",
+                 "sac.batch_size=64", "sac.actor_hidden=[32,32]", "sac.critic_hidden=[32,32]") for a in ("--set", kv)]
+EXPERT_PHASES = ((signal.SIGINT, 1200), (signal.SIGTERM, 2200))  # signal, env step held at
+
+
+def expert_outcome(out: Path) -> dict:
+    from combou_core.checkpoint import safe_load
+
+    return {"card": json.loads((out / "hopper.json").read_text()), "actor": safe_load(out / "hopper.pt")}
+
+
+@pytest.fixture(scope="module")
+def expert_chain(tmp_path_factory) -> dict:
+    """An uninterrupted `expert train`; then, in another home, the same command stopped by SIGINT, its
+    relaunch stopped by SIGTERM, and a last relaunch."""
+    root = tmp_path_factory.mktemp("expert")
+    ref = subprocess.run([sys.executable, *EXPERT, "--out", str(root / "ref-out")], env=child_env(root / "ref-home"),
+                         cwd=ROOT, capture_output=True, text=True, timeout=LAUNCH_S)
+    assert ref.returncode == 0, ref.stdout[-3000:] + ref.stderr[-3000:]
+    home, out = root / "home", root / "out"
+    cmd = [sys.executable, *EXPERT, "--out", str(out)]
+    phases: dict[str, dict] = {}
+    for sig, hold in EXPERT_PHASES:
+        seen = phases[sig.name] = {"hold": hold}
+        for stale in (home / "scratch" / "expert").glob("*/held"):
+            stale.unlink()
+        with open(root / f"{sig.name}.out", "w") as out_f, open(root / f"{sig.name}.err", "w") as err_f:
+            launch = subprocess.Popen(cmd, env=child_env(home, COMBOU_HOLD_AFTER_STEP=str(hold)), cwd=ROOT,
+                                      stdout=out_f, stderr=err_f, start_new_session=True)
+        tree: dict[int, float] = {}
+        try:
+            held = poll(lambda: launch.poll() is not None or list((home / "scratch" / "expert").glob("*/held")),
+                        LAUNCH_S)
+            if held is True or not held or launch.poll() is not None:
+                seen["error"] = f"never held (exit {launch.poll()}): {(root / f'{sig.name}.err').read_text()[-3000:]}"
+                break
+            seen["scratch"] = held[0].parent
+            tree = tree_of(launch.pid)
+            t0 = time.monotonic()
+            launch.send_signal(sig)
+            try:
+                launch.wait(timeout=STOP_S)
+            except subprocess.TimeoutExpired:
+                pass
+            seen["stopped_s"], seen["returncode"] = time.monotonic() - t0, launch.poll()
+            poll(lambda: not running(tree), GONE_S)
+            seen["left"] = [(p.pid, " ".join(p.cmdline())) for p in running(tree)]
+        finally:
+            if launch.poll() is None:
+                launch.kill()
+                launch.wait(30)
+            kill_tree(tree)
+        seen["stdout"], seen["stderr"] = (root / f"{sig.name}.out").read_text(), (root / f"{sig.name}.err").read_text()
+        seen["files"] = sorted(p.name for d in (out, seen["scratch"]) if d.exists() for p in d.iterdir())
+    final = None
+    if all("error" not in p for p in phases.values()):
+        final = subprocess.run(cmd, env=child_env(home), cwd=ROOT, capture_output=True, text=True, timeout=LAUNCH_S)
+        after = [phases[s.name]["stdout"] for s, _ in EXPERT_PHASES[1:]] + [final.stdout]
+        for (sig, _), nxt in zip(EXPERT_PHASES, after):
+            phases[sig.name]["next_stdout"] = nxt
+    return {"reference": expert_outcome(root / "ref-out"), "phases": phases, "final": final, "out": out}
+
+
+@pytest.mark.parametrize("sig", [s for s, _ in EXPERT_PHASES], ids=lambda s: s.name)
+def test_expert_train_stops_at_a_checkpoint_on_a_signal_and_the_next_launch_resumes_there(expert_chain, sig):
+    import re
+
+    seen = expert_chain["phases"].get(sig.name)
+    assert seen is not None and "error" not in seen, expert_chain["phases"]
+    assert seen["stopped_s"] < STOP_S and seen["returncode"] == 128 + sig, seen
+    assert not seen["left"], seen["left"]
+    err = seen["stderr"].strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {sig.name} received, stopping at the next checkpoint"), err
+    assert err[0].endswith("rerun the same command to resume"), err
+    # It went on to the end of the episode it was in, checkpointed there, and said so.
+    [step] = re.findall(r"^stopped at step (\d+), checkpointed in (?:.*)checkpoint\.pt; rerun", seen["stdout"], re.M)
+    assert int(step) >= seen["hold"], seen["stdout"]
+    assert "checkpoint.pt" in seen["files"] and not [f for f in seen["files"] if f.startswith(".")], seen["files"]
+    assert f"resuming Hopper-v5 expert from step {step}" in seen["next_stdout"], seen["next_stdout"]
+
+
+def test_expert_train_after_the_signals_ends_with_the_uninterrupted_expert(expert_chain):
+    import torch
+
+    final = expert_chain["final"]
+    assert final is not None, expert_chain["phases"]
+    assert final.returncode == 0, final.stdout[-3000:] + final.stderr[-3000:]
+    got, ref = expert_outcome(expert_chain["out"]), expert_chain["reference"]
+    assert got["card"] == ref["card"]
+    assert got["actor"].keys() == ref["actor"].keys()
+    for k, v in ref["actor"].items():
+        assert torch.equal(v, got["actor"][k]), k
 
 
 # A launcher whose child ignores SIGTERM: `flows.lifecycle` on its own, in a bare process (no flow).
@@ -270,10 +380,10 @@ with lifecycle.stop_on_signals():
 """
 
 
-def stubborn_launch(tmp_path: Path, **env: str):
+def stubborn_launch(tmp_path: Path, script: str = STUBBORN, **env: str):
     out = tmp_path / "out"
     with open(out, "w") as out_f, open(tmp_path / "err", "w") as err_f:
-        proc = subprocess.Popen([sys.executable, "-c", STUBBORN], env=child_env(tmp_path / "home", **env), cwd=ROOT,
+        proc = subprocess.Popen([sys.executable, "-c", script], env=child_env(tmp_path / "home", **env), cwd=ROOT,
                                 stdout=out_f, stderr=err_f, start_new_session=True)
     pid = poll(lambda: out.read_text().strip() or proc.poll() is not None, LAUNCH_S)
     assert proc.poll() is None, (tmp_path / "err").read_text()
@@ -307,7 +417,28 @@ def test_a_child_that_ignores_sigterm_is_killed_after_the_grace_or_at_once_on_a_
         kill_tree(tree)
 
 
-def test_ui_sigterm_ends_the_mlflow_server_and_frees_the_port(tmp_path):
+def test_a_launcher_killed_outright_leaves_no_process_behind(tmp_path):
+    """SIGKILL to a launcher whose child ignores SIGTERM, runs in a session of its own and never looks
+    at its parent (as a local Ray instance's dashboard agent behaves): the launch's reaper ends it."""
+    script = STUBBORN.replace('stdout=subprocess.PIPE)', 'stdout=subprocess.PIPE, start_new_session=True)')
+    proc, tree, child = stubborn_launch(tmp_path, script)
+    assert child in tree and any("reaper.py" in " ".join(p.cmdline()) for p in running(tree)), tree
+    try:
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=STOP_S) == -signal.SIGKILL
+        assert poll(lambda: not running(tree), GONE_S), ([(p.pid, p.cmdline()) for p in running(tree)], (tmp_path / "err").read_text())  # the child, the reaper
+        err = (tmp_path / "err").read_text()
+        assert f"combou reaper: the launcher (pid {proc.pid}) is gone; ended 1 process(es) it left: {child}" in err, err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+        kill_tree(tree)
+
+
+def test_ui_sigterm_ends_the_mlflow_server_and_frees_the_port(tmp_path, killed_launch):
+    # Runs a launch killed by SIGKILL left RUNNING: the UI marks them KILLED before it serves them.
+    parent, child = killed_launch(tmp_path / "home", "ident-ui")
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -329,9 +460,12 @@ def test_ui_sigterm_ends_the_mlflow_server_and_frees_the_port(tmp_path):
         assert poll(healthy, LAUNCH_S, 0.25) and ui.poll() is None, log.read_text()[-3000:]
         tree = tree_of(ui.pid)
         assert len(tree) >= 2, tree  # the CLI, `mlflow server` (and its uvicorn worker)
+        assert [mlflow_client(tmp_path / "home").get_run(r).info.status for r in (parent, child)] == ["KILLED"] * 2
         ui.send_signal(signal.SIGTERM)
         assert ui.wait(timeout=STOP_S) == 143, log.read_text()[-3000:]
-        assert log.read_text().strip().splitlines()[-1] == "error: SIGTERM received: the MLflow UI stopped"
+        lines = log.read_text().strip().splitlines()
+        assert lines[-1] == "error: SIGTERM received: the MLflow UI stopped", lines
+        assert "MLflow: 2 RUNNING run(s) of a launch that is gone marked KILLED" in log.read_text(), lines
         assert poll(lambda: not running(tree), GONE_S), running(tree)
     finally:
         if ui.poll() is None:
