@@ -49,6 +49,8 @@ import threading
 import time
 from typing import Iterator, Optional
 
+from . import reaper
+
 COMMANDS = ("grid", "run", "stage")  # the CLI commands that run under `stop_on_signals`
 CHECKPOINTING_COMMANDS = (("expert", "train"),)  # and those under `stop_at_checkpoint`
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -81,13 +83,13 @@ def stop_on_signals() -> Iterator[None]:
 
     before = {s: signal.getsignal(s) for s in SIGNALS}
     _active, _stopping, _hint_line = True, None, _hint()
-    reaper = _start_reaper()
+    watcher = _start_reaper()
     arm()
     try:
         yield
     finally:
         _active = False
-        _dismiss(reaper)
+        _dismiss(watcher)
         with _lock:
             _runs.clear()
             _seen.clear()
@@ -153,6 +155,7 @@ def _overdue(signum: int) -> None:
 
 
 _reaper_pid: Optional[int] = None
+_mark = ""  # this launch's mark (flows.reaper.MARK) in the environment of what it starts
 
 
 def _start_reaper():
@@ -160,17 +163,16 @@ def _start_reaper():
     The launch's mark goes into the environment first, for every process started from now on; only
     while this is the one thread (as in the CLI, before Prefect or MLflow is imported): a thread that
     read os.environ meanwhile could fail (issue 14's start-up race)."""
-    global _reaper_pid
+    global _reaper_pid, _mark
     import subprocess
-    from pathlib import Path
 
     import psutil
 
     mark = f"{os.getpid()}:{psutil.Process().create_time():.2f}"
     if threading.active_count() == 1:
-        os.environ["COMBOU_LAUNCH"] = mark
+        os.environ[reaper.MARK] = _mark = mark
     try:
-        proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("reaper.py")), str(os.getpid()), mark],
+        proc = subprocess.Popen([sys.executable, reaper.__file__, str(os.getpid()), mark],
                                 stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, start_new_session=True)
     except OSError as e:
         _write(f"warning: no reaper for this launch ({e}); a SIGKILL may leave processes behind\n")
@@ -179,19 +181,20 @@ def _start_reaper():
     return proc
 
 
-def _dismiss(reaper) -> None:
+def _dismiss(watcher) -> None:
     """The launch ended by itself, its processes stopped: the reaper exits without reaping. The mark
     leaves the environment if it can safely (one thread)."""
-    global _reaper_pid
-    if threading.active_count() == 1:
-        os.environ.pop("COMBOU_LAUNCH", None)
-    if reaper is None:
+    global _reaper_pid, _mark
+    if threading.active_count() == 1 and _mark:
+        os.environ.pop(reaper.MARK, None)
+        _mark = ""
+    if watcher is None:
         return
     with contextlib.suppress(OSError, ValueError):
-        reaper.stdin.write(b"done")
-        reaper.stdin.close()
+        watcher.stdin.write(b"done")
+        watcher.stdin.close()
     with contextlib.suppress(Exception):
-        reaper.wait(5)
+        watcher.wait(5)
     _reaper_pid = None
 
 
@@ -333,7 +336,8 @@ def _resource_tracker_pid() -> Optional[int]:
 def _tree() -> list:
     """psutil handles of the processes under this one that still run: the descendants now, every one
     seen by an earlier call (a process whose parent we stopped is re-parented away from us, but it is
-    still ours), and whatever runs in the API server's session."""
+    still ours), whatever runs in the API server's session, and every process carrying the launch's
+    mark (`flows.reaper.MARK`: one whose parent died before we ever saw it)."""
     import psutil
 
     with contextlib.suppress(psutil.Error):
@@ -343,6 +347,9 @@ def _tree() -> list:
     for pid in _pids_of(_api_server()):
         with contextlib.suppress(psutil.Error):
             _seen.setdefault(pid, psutil.Process(pid).create_time())
+    if _mark and os.environ.get(reaper.MARK) == _mark:
+        for pid, created in reaper.marked(_mark).items():
+            _seen.setdefault(pid, created)
     skip = (_resource_tracker_pid(), _reaper_pid)  # both end by themselves once we have exited
     out = []
     for pid, created in list(_seen.items()):

@@ -96,12 +96,21 @@ def marked(mark: str) -> dict[int, float]:
     return out
 
 
-def reap(seen: dict[int, float]) -> list[int]:
-    """SIGTERM what still runs of `seen` after SETTLE_S, SIGKILL what is left after GRACE_S; the pids
-    ended. The pause lets what is exiting anyway go first (a process the launcher SIGKILLed just
-    before it exited, a worker that polls its parent), so that only real leftovers are named."""
+def _name(p: psutil.Process) -> str:
+    try:
+        return " ".join(p.cmdline())[:80] or p.name()
+    except psutil.Error:
+        return "?"
+
+
+def reap(seen: dict[int, float]) -> list[str]:
+    """SIGTERM what still runs of `seen` after SETTLE_S, SIGKILL what is left after GRACE_S; the
+    processes ended ("pid (command line)"). The pause lets what is exiting anyway go first (a process
+    the launcher SIGKILLed just before it exited, a worker that polls its parent), so that only real
+    leftovers are named."""
     procs = [p for p in (_same(pid, c) for pid, c in seen.items()) if p is not None and not _is_resource_tracker(p)]
     _, procs = psutil.wait_procs(procs, timeout=SETTLE_S)
+    names = {p.pid: _name(p) for p in procs}
     for p in procs:
         try:
             p.terminate()
@@ -114,7 +123,7 @@ def reap(seen: dict[int, float]) -> list[int]:
         except psutil.Error:
             pass
     psutil.wait_procs(alive, timeout=GRACE_S)
-    return [p.pid for p in procs]
+    return [f"{p.pid} ({names.get(p.pid, '?')})" for p in procs]
 
 
 def main(argv: list[str]) -> int:
@@ -129,7 +138,7 @@ def main(argv: list[str]) -> int:
     ended = reap({**seen, **marked(mark)}) if seen is not None else []
     if ended:
         os.write(2, f"combou reaper: the launcher (pid {pid}) is gone; ended {len(ended)} process(es) "
-                    f"it left: {' '.join(map(str, ended))}\n".encode())
+                    f"it left: {', '.join(ended)}\n".encode())
     return 0
 
 

@@ -428,7 +428,7 @@ def test_a_launcher_killed_outright_leaves_no_process_behind(tmp_path):
         assert proc.wait(timeout=STOP_S) == -signal.SIGKILL
         assert poll(lambda: not running(tree), GONE_S), ([(p.pid, p.cmdline()) for p in running(tree)], (tmp_path / "err").read_text())  # the child, the reaper
         err = (tmp_path / "err").read_text()
-        assert f"combou reaper: the launcher (pid {proc.pid}) is gone; ended 1 process(es) it left: {child}" in err, err
+        assert f"combou reaper: the launcher (pid {proc.pid}) is gone; ended 1 process(es) it left: {child} (" in err, err
     finally:
         if proc.poll() is None:
             proc.kill()
