@@ -142,6 +142,9 @@ def cmd_stage(args) -> int:
 
 def cmd_report(args) -> int:
     from .report import CollapseRule, write_report
+    from .tracking import mark_stale_runs
+
+    mark_stale_runs()  # a launch killed outright left its runs RUNNING
 
     collapse = None
     if args.drop_after_collapse:
@@ -157,8 +160,9 @@ def cmd_report(args) -> int:
 def cmd_ui(args) -> int:
     from .mlflow_view import base_url, runs_url
     from .servers import mlflow_ui
-    from .tracking import grid_to_browse
+    from .tracking import grid_to_browse, mark_stale_runs
 
+    mark_stale_runs()  # a launch killed outright left its runs RUNNING: the UI shows them KILLED
     grid = grid_to_browse(args.name)  # an unknown grid fails here (exit 2), before any server starts
     page = runs_url(base_url(args.host, args.port), grid[1] if grid else None)
     print(f"grid {grid[0]}: {page}" if grid else f"no grid in the store yet; experiments: {page}", flush=True)
@@ -234,10 +238,17 @@ def main(argv: Optional[list[str]] = None) -> int:
         logging.getLogger(noisy).setLevel(logging.WARNING)
     parser = build_parser()
     args = parser.parse_args(argv)
-    # grid/run/stage: SIGINT and SIGTERM end the launch and every process it started (flows/lifecycle.py)
-    stops = lifecycle.stop_on_signals() if args.command in lifecycle.COMMANDS else contextlib.nullcontext()
+    # grid/run/stage: SIGINT and SIGTERM end the launch and every process it started; expert train:
+    # they stop it at its next checkpoint (flows/lifecycle.py)
+    if args.command in lifecycle.COMMANDS:
+        stops = lifecycle.stop_on_signals()
+    elif (args.command, getattr(args, f"{args.command}_command", None)) in lifecycle.CHECKPOINTING_COMMANDS:
+        stops = lifecycle.stop_at_checkpoint()
+    else:
+        stops = contextlib.nullcontext()
     try:
-        with stops:
+        with stops as stop:
+            args.stop = stop  # a lifecycle.StopRequest for the commands that checkpoint on a signal
             return int(args.func(args) or 0)
     except CombouError as e:
         print(f"error: {e}", file=sys.stderr)

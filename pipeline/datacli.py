@@ -10,6 +10,7 @@ Commands that make a dataset print its id (the artifact key) as the last line of
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -63,12 +64,14 @@ def register(subparsers) -> None:
     t.add_argument("--steps", type=_positive_int, default=1_000_000)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", type=Path, default=None, help="output directory (default: the shipped experts)")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override the SAC settings, e.g. start_steps=1000 or sac.batch_size=128")
     t.set_defaults(func=cmd_expert_train)
     m = esub.add_parser("medium", help="train a medium policy: the expert's SAC stopped near a third of its return")
     m.add_argument("--env", required=True)
     m.add_argument("--max-steps", type=_positive_int, default=300_000, help="stop here if the target is not reached")
     m.add_argument("--seed", type=int, default=0)
-    m.add_argument("--out", type=Path, default=expert_mod.MEDIUM_DIR, help="output directory (default: shipped)")
+    m.add_argument("--out", type=Path, default=None, help="output directory (default: the shipped medium policies)")
     m.set_defaults(func=cmd_expert_medium)
 
 
@@ -172,10 +175,19 @@ def cmd_expert_train(args) -> int:
 
     env_id = resolve_env_id(args.env)
     out = Path(args.out) if args.out is not None else expert_mod.SHIPPED_DIR
+    cfg = expert_mod.expert_config(tuple(args.set or ()))
     store = ArtifactStore()
-    # The checkpoint lives in the store's scratch space, so a killed run resumes where it stopped.
-    ckpt = store.scratch_dir("expert", f"{short_name(env_id)}-s{args.seed}") / "checkpoint.pt"
-    card = expert_mod.train_expert(env_id, args.steps, out, ckpt, seed=args.seed)
+    # The checkpoint lives in the store's scratch space, so a stopped or killed run resumes where it
+    # stopped; other settings than the default ones train (and resume) apart.
+    sets = expert_mod.config_overrides(cfg)
+    key = f"{short_name(env_id)}-s{args.seed}" + (f"-{hashlib.sha256(' '.join(sets).encode()).hexdigest()[:10]}"
+                                                   if sets else "")
+    ckpt = store.scratch_dir("expert", key) / "checkpoint.pt"
+    stop = getattr(args, "stop", None)  # set by SIGINT / SIGTERM under the main CLI
+    card = expert_mod.train_expert(env_id, args.steps, out, ckpt, seed=args.seed, cfg=cfg,
+                                   should_stop=stop)
+    if stop:
+        return 128 + stop.signum
     if card:
         print(f"expert {env_id}: eval return {card['eval_return']:.1f}, sampled return "
               f"{card['sampled_return']:.1f} -> {out / short_name(env_id)}.pt")
@@ -185,14 +197,18 @@ def cmd_expert_train(args) -> int:
 
 
 def cmd_expert_medium(args) -> int:
+    from combou_core.envs import resolve_env_id, short_name
+    from pipeline import expert as expert_mod
+
     env_id = resolve_env_id(args.env)
+    out = Path(args.out) if args.out is not None else expert_mod.MEDIUM_DIR
     store = ArtifactStore()
     ckpt = store.scratch_dir("expert", f"{short_name(env_id)}-medium-s{args.seed}") / "checkpoint.pt"
-    card = expert_mod.train_medium(env_id, args.max_steps, Path(args.out), ckpt, seed=args.seed)
+    card = expert_mod.train_medium(env_id, args.max_steps, out, ckpt, seed=args.seed)
     if not card:
         print(f"no medium policy for {env_id} in this run (no evaluation reached half the target)")
         return 0
     print(f"medium {env_id}: eval return {card['eval_return']:.1f} (target {card['target_return']:.1f}) at step "
           f"{card['env_steps']}, sampled return {card['sampled_return']:.1f}, replay buffer "
-          f"{card['replay']['transitions']} transitions -> {Path(args.out) / short_name(env_id)}.pt")
+          f"{card['replay']['transitions']} transitions -> {out / short_name(env_id)}.pt")
     return 0
