@@ -29,6 +29,22 @@ def synthetic_arrays(n: int, seed: int = 0, obs_dim: int = OBS_DIM, act_dim: int
     }
 
 
+def cpu_info() -> dict:
+    """The CPU's model name (/proc/cpuinfo) and whether it has AMX tiles (torch's probe)."""
+    import platform
+
+    model = platform.processor()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    return {"model": model, "amx": bool(probe()) if probe else False}
+
+
 def load_note() -> str:
     """1-minute load average and the number of CPUs, to tell a quiet machine from a disturbed one."""
     try:
@@ -55,12 +71,23 @@ def busy_others() -> int:
     return n
 
 
+# The benchmarks' clock: wall time, or this process's CPU time (`use_clock("cpu")`), which a 1-thread
+# benchmark can use on a shared machine: time spent preempted by other processes is not counted.
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = time.perf_counter
+
+
+def use_clock(name: str) -> None:
+    global clock
+    clock = CLOCKS[name]
+
+
 def time_calls(fn: Callable[[], object], reps: int) -> float:
     """Seconds per call of fn, over reps calls."""
-    t0 = time.perf_counter()
+    t0 = clock()
     for _ in range(reps):
         fn()
-    return (time.perf_counter() - t0) / reps
+    return (clock() - t0) / reps
 
 
 # --- GEMM set of a training step: every matmul the step runs, by shape ------------------------------

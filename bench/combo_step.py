@@ -35,7 +35,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-CONFIGS = ("paper", "paper_v3", "d3rlpy")
+CONFIGS = ("paper", "paper_v3", "d3rlpy", "cpu")
+DEFAULT_CONFIGS = ("paper", "paper_v3", "d3rlpy")
 
 
 def build_trainer(name: str, seed: int = 0, n_labeled: int = 10_000, n_unlabeled: int = 100_000,
@@ -58,6 +59,9 @@ def build_trainer(name: str, seed: int = 0, n_labeled: int = 10_000, n_unlabeled
         variant = VARIANTS["v3"]
     elif name == "d3rlpy":
         cfg = cfg.replace(sac=cfg.sac.replace(actor_hidden=(256, 256), critic_hidden=(256, 256)))
+    elif name == "cpu":  # the cpu and study profiles' step: 128x128 nets, 4 actions per kind, batch-wide push-down
+        cfg = ComboConfig(num_repeat=4)
+        cfg = cfg.replace(sac=cfg.sac.replace(actor_hidden=(128, 128), critic_hidden=(128, 128)))
     elif name != "paper":
         raise SystemExit(f"unknown config {name}")
     la, ua, ma = (synthetic_arrays(n, seed=i) for i, n in enumerate((n_labeled, n_unlabeled, model_rows)))
@@ -121,12 +125,18 @@ def head_dx_flops(tr) -> int:
 
 
 def worker(args) -> dict:
+    """Each config's step at each precision, alternating the precisions round by round in this
+    process (one trainer; the step's cost does not depend on the values), each round between two
+    measurements of that precision's floor."""
     import torch
 
     torch.set_num_threads(args.threads)
+    import benchlib
     from benchlib import GemmTimer, big_mm_gflops, busy_others, gemm_flops, load_note, median
+    from combou_core.precision import matmul_precision
 
-    out = {"threads": args.threads, "torch": torch.__version__, "load_start": load_note(),
+    benchlib.use_clock(args.clock)
+    out = {"threads": args.threads, "torch": torch.__version__, "load_start": load_note(), "clock": args.clock,
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
            "busy_procs_start": busy_others(), "configs": {}}
     for name in args.configs:
@@ -143,30 +153,50 @@ def worker(args) -> dict:
         # The floor's rate: the step's main GEMMs (hidden x hidden layers, ~97% of its FLOPs), forward
         # and both backward layouts, timed with torch.mm / torch.bmm; the narrow layers do not lower it.
         main = [g for g in gemms if min(g[3:6]) >= 64]
-        for _ in range(args.warmup):
-            step()
         counted = None if args.no_flops else count_flops_once(tr, step)
-        timer = None if args.no_flops else GemmTimer(main)
-        times, floors, rates = [], [], []
+        timers, times, rates, last = {}, {}, {}, {}
+        for p in args.precisions:
+            with matmul_precision(p):
+                for _ in range(args.warmup):
+                    step()
+                timers[p] = None if args.no_flops else GemmTimer(main)  # calibrated at this precision
+            times[p], rates[p] = [], []
+
+        def floor(p):
+            if timers[p]:
+                with matmul_precision(p):
+                    last[p] = timers[p].measure()
+                rates[p].append(last[p]["gflops"])
+
         for _ in range(args.rounds):
-            if timer:
-                m = timer.measure()
-                floors.append(m["floor_s"])
-                rates.append(m["gflops"])
-            t0 = time.perf_counter()
-            for _ in range(args.steps):
-                step()
-            times.append((time.perf_counter() - t0) / args.steps)
-        if timer:  # one more floor after the last round so each round sits between two measurements
-            m = timer.measure()
-            floors.append(m["floor_s"])
-            rates.append(m["gflops"])
-        floors = [analytic / (r * 1e9) for r in rates]  # floor = the step's FLOPs / the main-shape rate
-        per_round = [t / (0.5 * (floors[i] + floors[i + 1])) for i, t in enumerate(times)] if timer else []
+            for p in args.precisions:
+                floor(p)
+                with matmul_precision(p):
+                    t0 = benchlib.clock()
+                    for _ in range(args.steps):
+                        step()
+                    times[p].append((benchlib.clock() - t0) / args.steps)
+        for p in args.precisions:  # one more floor after the last round so each round sits between two
+            floor(p)
+        by_precision = {}
+        for p in args.precisions:
+            rec = {"ms_per_step": 1e3 * median(times[p]), "ms_per_step_min": 1e3 * min(times[p]),
+                   "ms_rounds": [round(1e3 * t, 2) for t in times[p]], "steps_per_s": 1.0 / median(times[p])}
+            if timers[p]:
+                floors = [analytic / (r * 1e9) for r in rates[p]]  # the step's FLOPs / the main-shape rate
+                per_round = [t / (0.5 * (floors[i] + floors[i + 1])) for i, t in enumerate(times[p])]
+                with matmul_precision(p):
+                    big = big_mm_gflops()
+                rec.update({
+                    "floor_ms": 1e3 * median(floors), "matmul_gflops": median(rates[p]),
+                    "floor_ratio": median(per_round), "floor_ratio_rounds": [round(x, 3) for x in per_round],
+                    "per_shape_gflops": {k: round(v, 1) for k, v in last[p]["per_shape_gflops"].items()},
+                    "big_mm_gflops_1024": big})
+            by_precision[p] = rec
+        first = args.precisions[0]
         rec = {
-            "ms_per_step": 1e3 * median(times), "ms_per_step_min": 1e3 * min(times),
-            "ms_rounds": [round(1e3 * t, 2) for t in times],
-            "steps_per_s": 1.0 / median(times),
+            **by_precision[first],  # today's keys: the first precision's figures (highest by default)
+            "precision": first,
             "flops_analytic": analytic, "flops_counted": counted,
             # counted = analytic - the head's dx (never formed: folded into the layer below).
             "flops_check": None if counted is None else {
@@ -174,14 +204,8 @@ def worker(args) -> dict:
                 "equal": counted == analytic - head_dx_flops(tr),
                 "main_gemm_share": sum(gemm_flops(g) for g in main) / analytic},
             "push_down_rows": sum(tr.counts[s] for s in tr.push_down),
+            "by_precision": by_precision,
         }
-        if timer:
-            rec.update({
-                "floor_ms": 1e3 * median(floors), "matmul_gflops": median(rates),
-                "floor_ratio": median(per_round), "floor_ratio_rounds": [round(x, 3) for x in per_round],
-                "per_shape_gflops": {k: round(v, 1) for k, v in m["per_shape_gflops"].items()},
-                "big_mm_gflops_1024": big_mm_gflops(),
-            })
         out["configs"][name] = rec
     out["load_end"] = load_note()
     out["busy_procs_end"] = busy_others()
@@ -220,17 +244,25 @@ def ab(args) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=CONFIGS)
+    p.add_argument("--configs", nargs="+", default=list(DEFAULT_CONFIGS), choices=CONFIGS)
+    p.add_argument("--precisions", nargs="+", default=None, choices=("highest", "bf16"),
+                   help="matmul precisions, alternated in each worker (default: highest, and bf16 on a CPU with AMX)")
     p.add_argument("--steps", type=int, default=10, help="steps per timing round")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--impl", choices=("current", "legacy"), default="current")
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                   help="cpu: this process's CPU time (1 thread on a shared machine: preemption not counted)")
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP count and the floor (timing only)")
     p.add_argument("--ab", action="store_true", help="alternate the legacy and current step in one process")
     p.add_argument("--d3rlpy-rounds", type=int, default=4,
                    help="alternating rounds against d3rlpy 1.1.1 (needs bench/.venv-d3rlpy; 0 skips)")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
+    from benchlib import cpu_info
+
+    cpu = cpu_info()
+    args.precisions = args.precisions or (["highest", "bf16"] if cpu["amx"] else ["highest"])
 
     if args.worker or args.ab:
         args.threads = args.threads[0]
@@ -241,7 +273,7 @@ def main() -> None:
     for t in args.threads:
         cmd = [sys.executable, __file__, "--worker", "--threads", str(t), "--configs", *args.configs,
                "--steps", str(args.steps), "--rounds", str(args.rounds), "--warmup", str(args.warmup),
-               "--impl", args.impl] + (["--no-flops"] if args.no_flops else [])
+               "--impl", args.impl, "--clock", args.clock, "--precisions", *args.precisions] + (["--no-flops"] if args.no_flops else [])
         env = dict(os.environ, OMP_NUM_THREADS=str(t))
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if proc.returncode:
@@ -249,28 +281,34 @@ def main() -> None:
             raise SystemExit(f"worker for {t} thread(s) failed")
         results[t] = json.loads(proc.stdout.strip().splitlines()[-1])
 
-    print(f"COMBO train_step, impl={args.impl}, torch {results[args.threads[0]]['torch']}, "
-          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'default')}; "
-          f"{args.rounds} rounds x {args.steps} steps; machine: "
+    print(f"COMBO train_step, impl={args.impl}, torch {results[args.threads[0]]['torch']}, CPU {cpu['model']} "
+          f"(AMX: {cpu['amx']}), OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'default')}; "
+          f"{args.rounds} rounds x {args.steps} steps per precision; machine: "
           + "; ".join(f"{t} thr: {r['load_start']}, busy procs {r['busy_procs_start']}" for t, r in results.items()))
-    hdr = f"{'config':9} {'thr':>3} {'ms/step':>8} {'steps/s':>8} {'GFLOP':>7} {'counted':>7} {'mm GF/s':>8} {'floor ms':>8} {'ratio':>6}"
+    hdr = (f"{'config':9} {'thr':>3} {'precision':>9} {'ms/step':>8} {'steps/s':>8} {'GFLOP':>7} {'counted':>7} "
+           f"{'mm GF/s':>8} {'floor ms':>8} {'ratio':>6}")
     print(hdr)
     print("-" * len(hdr))
     for t, r in results.items():
         for name, c in r["configs"].items():
             cnt = f"{c['flops_counted'] / 1e9:7.3f}" if c["flops_counted"] else "      -"
-            print(f"{name:9} {t:>3} {c['ms_per_step']:8.1f} {c['steps_per_s']:8.2f} {c['flops_analytic'] / 1e9:7.3f} "
-                  f"{cnt} {c.get('matmul_gflops', float('nan')):8.1f} {c.get('floor_ms', float('nan')):8.1f} "
-                  f"{c.get('floor_ratio', float('nan')):6.3f}")
+            for prec, b in c["by_precision"].items():
+                print(f"{name:9} {t:>3} {prec:>9} {b['ms_per_step']:8.1f} {b['steps_per_s']:8.2f} "
+                      f"{c['flops_analytic'] / 1e9:7.3f} {cnt} {b.get('matmul_gflops', float('nan')):8.1f} "
+                      f"{b.get('floor_ms', float('nan')):8.1f} {b.get('floor_ratio', float('nan')):6.3f}")
+            if {"highest", "bf16"} <= set(c["by_precision"]):
+                bp = c["by_precision"]
+                print(f"{'':9} {'':>3} {'bf16/fp32':>9} {bp['bf16']['ms_per_step'] / bp['highest']['ms_per_step']:8.3f}")
     d3 = {}
     if args.d3rlpy_rounds and "d3rlpy" in args.configs:
         import compare_d3rlpy
 
         if compare_d3rlpy.available():
             for t in args.threads:
-                d3[str(t)] = r = compare_d3rlpy.compare(t, args.d3rlpy_rounds, args.steps)
+                # ours at the last precision benchmarked (bf16 on an AMX CPU); d3rlpy at torch's fp32
+                d3[str(t)] = r = compare_d3rlpy.compare(t, args.d3rlpy_rounds, args.steps, precision=args.precisions[-1])
                 print(f"vs d3rlpy 1.1.1 at its settings, {t} thread(s), alternating A/B x {args.d3rlpy_rounds}: "
-                      f"ours {r['ours_ms']:.1f} ms, d3rlpy {r['d3rlpy_ms']:.1f} ms -> {r['ratio_vs_d3rlpy']:.2f}x "
+                      f"ours ({r['ours_precision']}) {r['ours_ms']:.1f} ms, d3rlpy {r['d3rlpy_ms']:.1f} ms -> {r['ratio_vs_d3rlpy']:.2f}x "
                       f"(rounds {r['ratio_rounds']}); matmul {r['matmul_gflops']:.1f} GFLOP/s")
         else:
             print("d3rlpy comparison skipped: bench/.venv-d3rlpy missing (bash bench/setup_d3rlpy.sh)")
@@ -285,7 +323,13 @@ def main() -> None:
         "ratio_vs_d3rlpy": first_d3["ratio_vs_d3rlpy"] if first_d3 else None,
         "by_threads": {str(t): r for t, r in results.items()},
         "vs_d3rlpy": d3 or None,
+        "cpu": {"model": cpu["model"], "amx": cpu["amx"]},
+        "by_precision": {p: {"ms_per_step": b["ms_per_step"], "floor_ratio": b.get("floor_ratio"),
+                             "floor_ms": b.get("floor_ms"), "matmul_gflops": b.get("matmul_gflops")}
+                         for p, b in top["by_precision"].items()},
     }
+    if {"highest", "bf16"} <= set(summary["by_precision"]):
+        summary["bf16_over_highest"] = top["by_precision"]["bf16"]["ms_per_step"] / top["ms_per_step"]
     print(json.dumps(summary))
 
 

@@ -5,7 +5,7 @@ bench/.venv-d3rlpy) as fresh subprocesses, and the float32 matmul rate is measur
 The ratio is theirs/ours per round (> 1: ours is faster), median over rounds.
 
     bash bench/setup_d3rlpy.sh            # once (~3 min): builds bench/.venv-d3rlpy
-    .venv/bin/python bench/compare_d3rlpy.py --threads 1 --rounds 4 --steps 20
+    .venv/bin/python bench/compare_d3rlpy.py --threads 1 --rounds 4 --steps 20 [--precision highest]
 The last line printed is one JSON object.
 """
 
@@ -21,6 +21,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(ROOT))
 D3RLPY_PY = Path(os.environ.get("D3RLPY_VENV", HERE / ".venv-d3rlpy")) / "bin" / "python"
 
 
@@ -49,9 +50,15 @@ def matmul_rate(threads: int) -> dict:
     return {"step_shape_gflops": t.measure()["gflops"], "mm1024_gflops": big_mm_gflops()}
 
 
-def compare(threads: int, rounds: int, steps: int, warmup: int = 5) -> dict:
-    ours_cmd = [str(ROOT / ".venv/bin/python"), str(HERE / "combo_step.py"), "--worker", "--threads", str(threads),
-                "--configs", "d3rlpy", "--steps", str(steps), "--rounds", "1", "--warmup", str(warmup), "--no-flops"]
+def compare(threads: int, rounds: int, steps: int, warmup: int = 5, precision: str = "auto") -> dict:
+    """`precision`: ours at this matmul precision (`auto`: what a run gets on this CPU; d3rlpy runs
+    torch's default, fp32)."""
+    from combou_core.precision import resolve
+
+    ours_precision = resolve(precision, "train_combo")
+    ours_cmd = [sys.executable, str(HERE / "combo_step.py"), "--worker", "--threads", str(threads),
+                "--configs", "d3rlpy", "--steps", str(steps), "--rounds", "1", "--warmup", str(warmup), "--no-flops",
+                "--precisions", ours_precision]
     theirs_cmd = [str(D3RLPY_PY), str(HERE / "d3rlpy_step.py"), "--threads", str(threads), "--steps", str(steps),
                   "--rounds", "1", "--warmup", str(warmup)]
     ours, theirs, ratios, rates = [], [], [], []
@@ -65,7 +72,7 @@ def compare(threads: int, rounds: int, steps: int, warmup: int = 5) -> dict:
     rates.append(matmul_rate(threads))
     from benchlib import load_note, median
 
-    return {"threads": threads, "rounds": rounds, "steps_per_round": steps,
+    return {"threads": threads, "rounds": rounds, "steps_per_round": steps, "ours_precision": ours_precision,
             "ours_ms": median(ours), "d3rlpy_ms": median(theirs), "ratio_vs_d3rlpy": median(ratios),
             "ours_rounds_ms": [round(x, 1) for x in ours], "d3rlpy_rounds_ms": [round(x, 1) for x in theirs],
             "ratio_rounds": [round(x, 3) for x in ratios],
@@ -79,15 +86,17 @@ def main() -> None:
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--rounds", type=int, default=4)
     p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--precision", default="auto", choices=("highest", "bf16", "auto"),
+                   help="our matmul precision (combou_core/precision.py; d3rlpy runs fp32)")
     args = p.parse_args()
     if not available():
         print(json.dumps({"ratio_vs_d3rlpy": None, "error": f"{D3RLPY_PY} missing: run bash bench/setup_d3rlpy.sh"}))
         return
     res = {}
     for t in args.threads:
-        r = compare(t, args.rounds, args.steps)
+        r = compare(t, args.rounds, args.steps, precision=args.precision)
         res[str(t)] = r
-        print(f"{t} thread(s): ours {r['ours_ms']:.1f} ms/step, d3rlpy 1.1.1 {r['d3rlpy_ms']:.1f} ms/step -> "
+        print(f"{t} thread(s): ours ({r['ours_precision']}) {r['ours_ms']:.1f} ms/step, d3rlpy 1.1.1 {r['d3rlpy_ms']:.1f} ms/step -> "
               f"{r['ratio_vs_d3rlpy']:.2f}x (rounds {r['ratio_rounds']}); matmul {r['matmul_gflops']:.1f} GFLOP/s "
               f"(1024^2 mm {r['mm1024_gflops']:.1f}); {r['load_end']}")
     first = res[str(args.threads[0])]

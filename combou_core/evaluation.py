@@ -10,6 +10,7 @@ import torch
 
 from .envs import REF_RETURNS, normalized_score
 from .nets import TanhGaussianActor
+from .precision import matmul_precision
 
 
 def evaluate(
@@ -29,7 +30,8 @@ def evaluate(
         lengths = np.zeros(episodes, dtype=np.int64)
         running = np.ones(episodes, dtype=bool)
         while running.any():
-            with torch.no_grad():
+            # Scores are measurements: the policy acts with fp32 products whatever precision trains it.
+            with torch.no_grad(), matmul_precision("highest"):
                 o = torch.as_tensor(obs, dtype=torch.float32, device=device)
                 act = actor.act(o, deterministic=deterministic).cpu().numpy()
             obs, rew, term, trunc, _ = envs.step(act)

@@ -62,6 +62,10 @@ class _ReluEnsembleQ(torch.autograd.Function):
         and dh = (mask·dL/dQ)(W·w)ᵀ);
       * weight gradients are only computed for inputs that require them: `frozen` passes (the actor
         loss, where only dQ/da matters) hand in detached weights and pay for the input gradient only.
+    Each chunk's activations are tensors of their own, (E, rows, width) and dense: oneDNN's batched
+    GEMMs (the bf16 path, `combou_core/precision.py`) copy any operand that is not dense or a dense
+    transpose, and slices of one (E, N, width) tensor are neither (measured: those copies took ~30% of
+    the bf16 step).
     Inputs: x (N, in) shared by all members or (E, N, in), then W1, b1, ..., W_head, b_head as stored
     by EnsembleLinear. Output (E, N).
     """
@@ -72,31 +76,33 @@ class _ReluEnsembleQ(torch.autograd.Function):
         E = Ws[0].shape[0]
         xin = x.unsqueeze(0).expand(E, -1, -1) if x.dim() == 2 else x
         N = xin.shape[1]
-        acts = [xin] + [torch.empty(E, N, W.shape[2], dtype=x.dtype, device=x.device) for W in Ws[:-1]]
+        chunks = _row_chunks(N, E, Ws)
         w_head_t = Ws[-1].transpose(1, 2)  # (E, 1, H_L)
+        acts: list[torch.Tensor] = []  # per chunk: its input, then each hidden layer's output
         q_parts = []
-        for s, t in _row_chunks(N, E, Ws):
-            h = xin[:, s:t]
-            for W, b, act in zip(Ws[:-1], bs[:-1], acts[1:]):
-                out = act[:, s:t]
-                torch.baddbmm(b, h, W, out=out)
-                h = out.relu_()
+        for s, t in chunks:
+            h = xin[:, s:t].contiguous()
+            acts.append(h)
+            for W, b in zip(Ws[:-1], bs[:-1]):
+                h = torch.baddbmm(b, h, W).relu_()
+                acts.append(h)
             q_parts.append(torch.baddbmm(bs[-1], w_head_t, h.transpose(1, 2)).view(E, t - s))  # Qᵀ = wᵀhᵀ
         q = torch.cat(q_parts, 1)  # (E, N); a new tensor, not a view, so callers may modify it in place
-        ctx.shared_input = x.dim() == 2
+        ctx.shared_input, ctx.chunks = x.dim() == 2, chunks
         ctx.save_for_backward(*acts, *params)
         return q
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_q: torch.Tensor):
-        saved = ctx.saved_tensors
-        L = (len(saved) - 1) // 3  # hidden layers; saved = L+1 activations, then 2(L+1) params
-        acts, params = saved[: L + 1], saved[L + 1:]
+        saved, chunks = ctx.saved_tensors, ctx.chunks
+        # saved = per chunk (L+1) activations, then 2(L+1) params: len = C(L+1) + 2(L+1).
+        L = len(saved) // (len(chunks) + 2) - 1
+        n_acts = len(chunks) * (L + 1)
+        params = saved[n_acts:]
         Ws = params[0::2]
         need = ctx.needs_input_grad  # (x, W1, b1, ..., W_head, b_head)
-        E, N = grad_q.shape
-        top = acts[-1]
+        E = grad_q.shape[0]
         w_head = Ws[-1].view(E, -1)
         scale = w_head.unsqueeze(1)  # (E, 1, H_L): the head weights, folded into the last hidden layer
         gW = [torch.zeros_like(W) if need[1 + 2 * i] else None for i, W in enumerate(Ws[:-1])]
@@ -104,16 +110,19 @@ class _ReluEnsembleQ(torch.autograd.Function):
               for i, W in enumerate(Ws[:-1])]
         W_t = [W.transpose(1, 2) for W in Ws[:-1]]
         W_t[-1] = (Ws[L - 1] * scale).transpose(1, 2)
-        gx = torch.empty(E, N, acts[0].shape[2], dtype=grad_q.dtype, device=grad_q.device) if need[0] else None
-        g_head = torch.zeros(E, 1, top.shape[2], dtype=top.dtype, device=top.device) if need[2 * L + 1] else None
-        for s, t in _row_chunks(N, E, Ws):
-            gq = grad_q[:, s:t]
+        width = Ws[L - 1].shape[2]
+        g_head = torch.zeros(E, 1, width, dtype=grad_q.dtype, device=grad_q.device) if need[2 * L + 1] else None
+        gx_parts = []
+        for c, (s, t) in enumerate(chunks):
+            acts = saved[c * (L + 1):(c + 1) * (L + 1)]
+            top = acts[-1]
+            gq = grad_q[:, s:t].unsqueeze(1).contiguous()  # (E, 1, rows)
             if g_head is not None:
-                g_head.baddbmm_(gq.unsqueeze(1), top[:, s:t])  # dwᵀ += dQᵀh
+                g_head.baddbmm_(gq, top)  # dwᵀ += dQᵀh
             # dL/dpre of the last hidden layer, over w: the ReLU mask applied to the broadcast dL/dQ.
-            g = torch.ops.aten.threshold_backward(gq.unsqueeze(-1).expand(E, t - s, top.shape[2]), top[:, s:t], 0.0)
+            g = torch.ops.aten.threshold_backward(gq.transpose(1, 2).expand(E, t - s, width), top, 0.0)
             for i in range(L - 1, -1, -1):  # layer i maps acts[i] -> acts[i + 1]
-                h_in = acts[i][:, s:t]
+                h_in = acts[i]
                 if gW[i] is not None:
                     gW[i].baddbmm_(h_in.transpose(1, 2), g)
                 if gb[i] is not None:
@@ -121,8 +130,8 @@ class _ReluEnsembleQ(torch.autograd.Function):
                 if i > 0:
                     gh = torch.bmm(g, W_t[i])
                     g = torch.ops.aten.threshold_backward.grad_input(gh, h_in, 0.0, grad_input=gh)
-                elif gx is not None:
-                    torch.bmm(g, W_t[0], out=gx[:, s:t])
+                elif need[0]:
+                    gx_parts.append(torch.bmm(g, W_t[0]))
         if gW[L - 1] is not None:
             gW[L - 1].mul_(scale)
         if gb[L - 1] is not None:
@@ -132,6 +141,7 @@ class _ReluEnsembleQ(torch.autograd.Function):
             grads += [gW[i], gb[i]]
         grads.append(None if g_head is None else g_head.transpose(1, 2))
         grads.append(grad_q.sum(1).view(E, 1, 1) if need[2 * L + 2] else None)
+        gx = torch.cat(gx_parts, 1) if gx_parts else None
         if gx is not None and ctx.shared_input:
             gx = gx.sum(0)
         return (gx, *grads)

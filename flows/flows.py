@@ -66,6 +66,7 @@ def stage_task(call: StageCall, settings: dict) -> dict:
     if settings.get("run_id"):
         tracker_logger = EpochLogger(settings["tracking_uri"], settings["experiment"], settings["run_id"])
     ctx = StageContext(ArtifactStore(Path(settings["home"])), settings["device"], settings["threads"],
+                       matmul_precision=settings.get("matmul_precision", "highest"),
                        on_epoch=tracker_logger, progress=settings.get("progress", True))
     try:
         res = run_stage(call, ctx, force=settings.get("force", False))
@@ -174,8 +175,8 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
     parent = tracker.start_parent(name, flatten(cfg.to_dict()), {
         "profile": cfg.profile, "envs": ",".join(envs), "variants": ",".join(variants),
         "seeds": ",".join(map(str, seeds)), "combou.home": home})
-    base = {"home": home, "device": cfg.run.device, "threads": cfg.run.threads, "tracking_uri": tracker.uri,
-            "experiment": name, "progress": progress}
+    base = {"home": home, "device": cfg.run.device, "threads": threads, "tracking_uri": tracker.uri,
+            "experiment": name, "progress": progress, "matmul_precision": cfg.run.matmul_precision}
     children: dict[tuple, str] = {}
     for (env, variant, seed), calls in plans.items():
         spec: VariantSpec = VARIANTS[variant]

@@ -7,9 +7,10 @@ import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 from combou_core.config import ComboConfig, ConfigBase, ConfigError, EnsembleConfig, _positive, _require
+from combou_core.precision import MATMUL_PRECISIONS
 
 PROFILES_DIR = Path(__file__).parent / "profiles"
 
@@ -38,8 +39,14 @@ class DataConfig(ConfigBase):
 class RunSettings(ConfigBase):
     device: str = "cpu"
     """torch device for training ('cpu', 'cuda', 'cuda:1')."""
-    threads: int = 1
-    """torch intra-op threads per stage (1 is steady on a busy machine)."""
+    threads: Optional[int] = None
+    """torch intra-op threads per stage; null: chosen with the workers (`flows/parallelism.py`; 1 on
+    CPU, where one thread per worker and one worker per core ran fastest)."""
+    matmul_precision: str = "auto"
+    """Float32 matmuls of the training stages (dynamics, reward, COMBO): "highest" (fp32), "bf16"
+    (bf16 products, fp32 accumulation, on a CPU with AMX) or "auto" (bf16 where the CPU has AMX and
+    learning parity was shown, `combou_core/precision.py`). Not in the artifact keys where parity was
+    shown; each stage's manifest records what it ran with."""
     final_window: int = 100
     """`final/normalized_score` = mean eval score over this many last evaluations (the paper: last 100 of
     1000 epochs, evaluated every epoch)."""
@@ -47,7 +54,11 @@ class RunSettings(ConfigBase):
     """Episodes of the evaluation stage after training."""
 
     def __post_init__(self):
-        _positive(self, "threads", "final_window", "final_eval_episodes")
+        _positive(self, "final_window", "final_eval_episodes")
+        if self.threads is not None:
+            _positive(self, "threads")
+        _require(self.matmul_precision in MATMUL_PRECISIONS, "RunSettings.matmul_precision",
+                 f"must be one of {list(MATMUL_PRECISIONS)}, got {self.matmul_precision!r}")
         _require(isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")),
                  "RunSettings.device", f"must be 'cpu' or 'cuda[:N]', got {self.device!r}")
         if self.device.startswith("cuda"):

@@ -8,7 +8,10 @@ A `StageCall` is one stage with its config and its input calls; its key (the art
 stage name and version, the config and the input keys, so a plan's keys are known before anything runs
 and a grid can share every artifact that several runs need (the L∪U dynamics model serves b2, v1, v2
 and v3 of one seed). `run_stage` computes a call under a cross-process file lock, or finds it cached.
-Device and thread settings are not in the keys: they change speed, not the experiment.
+Device and thread settings are not in the keys: they change speed, not the experiment. Nor is the
+matmul precision of a training stage whose bf16 learning parity is shown (`combou_core/precision.py`);
+a stage run in bf16 without it gets `matmul_precision` in its config, and so another key. Every
+manifest records the precision its stage ran with.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from combou_core.errors import CombouError
 from combou_core.evaluation import discounted_returns, evaluate, final_and_best
 from combou_core.labeling import rewards_for
 from combou_core.nets import TanhGaussianActor
+from combou_core import precision
 from combou_core.variants import VariantSpec
 
 from .config import PipelineConfig
@@ -76,6 +80,7 @@ class StageContext:
     store: ArtifactStore
     device: str = "cpu"
     threads: int = 1
+    matmul_precision: str = "highest"  # the setting (run.matmul_precision); each stage resolves it
     on_epoch: Optional[Callable[[str, dict], None]] = None  # (stage, metrics) for live tracking
     progress: bool = True
 
@@ -267,6 +272,15 @@ def compute_evaluate(call, inputs, out, ctx, scratch) -> dict:
     return metrics
 
 
+# The stages whose GEMMs run at `run.matmul_precision`; the others (data, labels, evaluation) in fp32.
+TRAINING_STAGES = ("train_dynamics", "train_reward", "train_combo")
+
+
+def stage_precision(stage: str, setting: str, device: str) -> str:
+    """The matmul precision `stage` runs with here: `highest` or `bf16`."""
+    return precision.resolve(setting, stage, device) if stage in TRAINING_STAGES else "highest"
+
+
 STAGES: dict[str, Stage] = {
     "dataset": Stage(1, compute_dataset),
     "split": Stage(1, compute_split),
@@ -315,6 +329,8 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
     env_id = resolve_env_id(env)
     name = short_name(env_id)
     cfg = cfg.for_env(name)
+    # {} unless a stage runs in bf16 without shown parity (then the precision is part of its key).
+    prec = {s: precision.key_entry(cfg.run.matmul_precision, s, cfg.run.device) for s in TRAINING_STAGES}
     d = cfg.data
     label = f"{name}/{variant.name}/s{seed}"
     lab = dataset_call(d.labeled_source, env_id, d.n_labeled, d.seed, store, "labeled")
@@ -322,9 +338,9 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
     split = StageCall("split", {"n_labeled": d.n_labeled, "n_unlabeled": d.n_unlabeled, "seed": d.seed},
                       (("labeled", lab), ("unlabeled", unl)), label=f"{name}")
     dyn = StageCall("train_dynamics", {"model": cfg.dynamics.to_dict(), "sources": sorted(variant.dynamics_data),
-                                       "seed": seed}, (("split", split),), label=f"{name}/s{seed}/P[{'+'.join(sorted(variant.dynamics_data))}]")
+                                       "seed": seed, **prec["train_dynamics"]}, (("split", split),), label=f"{name}/s{seed}/P[{'+'.join(sorted(variant.dynamics_data))}]")
     rew = StageCall("train_reward", {"model": cfg.reward.to_dict(), "sources": sorted(variant.reward_data),
-                                     "seed": seed}, (("split", split),), label=f"{name}/s{seed}/R[{'+'.join(sorted(variant.reward_data))}]")
+                                     "seed": seed, **prec["train_reward"]}, (("split", split),), label=f"{name}/s{seed}/R[{'+'.join(sorted(variant.reward_data))}]")
     calls = {"dataset": lab, "split": split, "train_dynamics": dyn, "train_reward": rew}
     combo_inputs: list[tuple[str, StageCall]] = [("split", split), ("dynamics", dyn), ("reward", rew)]
     if variant.u_rewards == "predicted":
@@ -333,7 +349,7 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
         calls["label_unlabeled"] = labels
         combo_inputs.append(("labels", labels))
     combo = StageCall("train_combo", {"combo": cfg.combo.to_dict(), "variant": variant.to_dict(), "env": env_id,
-                                      "seed": seed}, tuple(combo_inputs), label=label)
+                                      "seed": seed, **prec["train_combo"]}, tuple(combo_inputs), label=label)
     ev = StageCall("evaluate", {"env": env_id, "episodes": cfg.run.final_eval_episodes, "seed": 1_000_000 + seed,
                                 "final_window": cfg.run.final_window}, (("combo", combo),), label=label)
     calls.update({"train_combo": combo, "evaluate": ev})
@@ -391,9 +407,12 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
         # the worker (thread, process, Dask or Ray), only on the stage's config and inputs.
         torch.manual_seed(int(key[:15], 16))
         scratch = store.scratch_dir(call.stage, key)
+        # A key that holds the precision (bf16 without shown parity) fixes it; else the setting decides.
+        prec = call.config.get("matmul_precision") or stage_precision(call.stage, ctx.matmul_precision, ctx.device)
         manifest = {"version": STAGES[call.stage].version, "config": call.config, "name": call.label,
-                    "inputs": {n: c.key for n, c in call.inputs}, "versions": _versions()}
-        with store.writer(call.stage, key, manifest) as out:
+                    "inputs": {n: c.key for n, c in call.inputs}, "versions": _versions(),
+                    "matmul_precision": prec}
+        with store.writer(call.stage, key, manifest) as out, precision.matmul_precision(prec):
             metrics = STAGES[call.stage].compute(call, inputs, out, ctx, scratch)
             manifest["metrics"] = metrics
             manifest["seconds"] = time.time() - t0
