@@ -84,7 +84,7 @@ class _ReluEnsembleQ(torch.autograd.Function):
             h = xin[:, s:t].contiguous()
             acts.append(h)
             for W, b in zip(Ws[:-1], bs[:-1]):
-                h = torch.baddbmm(b, h, W).relu_()
+                h = _add_relu_(torch.bmm(h, W), b)
                 acts.append(h)
             q_parts.append(torch.baddbmm(bs[-1], w_head_t, h.transpose(1, 2)).view(E, t - s))  # Qᵀ = wᵀhᵀ
         q = torch.cat(q_parts, 1)  # (E, N); a new tensor, not a view, so callers may modify it in place
@@ -145,6 +145,14 @@ class _ReluEnsembleQ(torch.autograd.Function):
         if gx is not None and ctx.shared_input:
             gx = gx.sum(0)
         return (gx, *grads)
+
+
+def _add_relu_(x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """relu(x + bias) in place, in one pass over the GEMM's fresh (cache-resident) output. Per (2,
+    1024, 256) chunk, 1 thread, Intel Xeon (Sapphire Rapids): bmm + this 0.72 ms against
+    baddbmm + relu_ 0.97 ms in bf16 (oneDNN's bias-initialised accumulation is slow), 2.10 against
+    2.27 in fp32."""
+    return torch.ops.aten._add_relu_(x, bias)
 
 
 def _row_chunks(n: int, ensemble: int, weights) -> list[tuple[int, int]]:

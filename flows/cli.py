@@ -62,7 +62,8 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", action="append", metavar="FILE", help="TOML or YAML file merged over the profile")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override, e.g. combo.cql_weight=1.0")
     p.add_argument("--runner", default="local", help="local | process | dask | ray")
-    p.add_argument("--workers", type=int, default=1, help="stages run at once")
+    p.add_argument("--workers", type=int, default=None,
+                   help="stages run at once (default: chosen for this machine, flows/parallelism.py)")
     p.add_argument("--address", default=None, help="Dask scheduler / Ray cluster address")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 

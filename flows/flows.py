@@ -28,7 +28,8 @@ from prefect.cache_policies import CacheKeyFnPolicy  # noqa: E402
 from combou_core.envs import short_name  # noqa: E402
 from combou_core.variants import VARIANTS, VariantSpec  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
-from pipeline.stages import StageCall, StageContext, plan_run, run_stage  # noqa: E402
+from pipeline.stages import (TRAINING_STAGES, StageCall, StageContext, plan_run, run_stage,  # noqa: E402
+                             stage_precision)
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 
 from . import lifecycle  # noqa: E402
@@ -112,21 +113,29 @@ class GridOutcome:
 
 
 def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[int], name: str = "combou",
-         runner: str = "local", workers: int = 1, address: Optional[str] = None,
+         runner: str = "local", workers: Optional[int] = None, address: Optional[str] = None,
          force_stages: tuple[str, ...] = (), force_scope: Optional[dict] = None, downstream: bool = False,
          progress: bool = True) -> GridOutcome:
-    """Plan the grid (raising on any bad input before compute starts), then run the flow."""
+    """Plan the grid (raising on any bad input before compute starts), then run the flow. `workers`
+    None and `cfg.run.threads` None are chosen for this machine (flows/parallelism.py)."""
+    from .parallelism import choose_parallelism, grid_width, usable_cores
     from .runners import make_task_runner
 
     store = ArtifactStore()
     specs = [VARIANTS[v] for v in variants]
     plans = {(e, v.name, s): plan_run(cfg, e, v, s, store) for e in envs for v in specs for s in seeds}
     force_keys = _force_keys(plans, force_stages, force_scope or {}, downstream)
-    task_runner = make_task_runner(runner, workers, address, cfg.run.threads, device=cfg.run.device)
+    chosen = choose_parallelism(grid_width(plans), runner, cfg.run.device, usable_cores(), workers,
+                                cfg.run.threads, address)
+    if (workers, cfg.run.threads) != chosen:
+        log.info("%d worker(s) x %d thread(s) (flows/parallelism.py; --workers and run.threads set them)", *chosen)
+    workers, threads = chosen
+    task_runner = make_task_runner(runner, workers, address, threads, device=cfg.run.device)
     f = grid_flow.with_options(task_runner=task_runner, flow_run_name=f"{name}")
     runs = [list(k) for k in plans]
     with _flow_api(lambda: Tracker(name)):  # MLflow's import and store setup while the API boots
-        return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress)
+        return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress,
+                 threads=threads)
 
 
 @contextlib.contextmanager
@@ -160,7 +169,8 @@ def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: b
 
 
 @flow(name="combou-grid", log_prints=True, persist_result=False)
-def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], progress: bool = True) -> GridOutcome:
+def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], progress: bool = True,
+              threads: int = 1) -> GridOutcome:
     lifecycle.arm()  # SIGINT/SIGTERM stop the launch, not Prefect's handler (which waits for the stages)
     t0 = time.time()
     logger = log  # plain logging: one line per stage, whatever Prefect's own log level
@@ -172,9 +182,12 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
     envs = sorted({k[0] for k in plans})
     variants = sorted({k[1] for k in plans})
     seeds = sorted({k[2] for k in plans})
+    # What run.matmul_precision resolves to here, per training stage (each stage's manifest, and its
+    # run's `matmul_precision.<stage>` tag at the end, record what the stage itself ran with).
+    resolved = ",".join(f"{s}={stage_precision(s, cfg.run.matmul_precision, cfg.run.device)}" for s in TRAINING_STAGES)
     parent = tracker.start_parent(name, flatten(cfg.to_dict()), {
         "profile": cfg.profile, "envs": ",".join(envs), "variants": ",".join(variants),
-        "seeds": ",".join(map(str, seeds)), "combou.home": home})
+        "seeds": ",".join(map(str, seeds)), "combou.home": home, "combou.matmul_precision": resolved})
     base = {"home": home, "device": cfg.run.device, "threads": threads, "tracking_uri": tracker.uri,
             "experiment": name, "progress": progress, "matmul_precision": cfg.run.matmul_precision}
     children: dict[tuple, str] = {}
@@ -184,7 +197,8 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
                   "env": env, "seed": seed}
         children[(env, variant, seed)] = tracker.child(
             parent, f"{short_name(env)}-{variant}-s{seed}", calls["train_combo"].key, params,
-            {"env": short_name(env), "variant": variant, "seed": str(seed), "profile": cfg.profile, "grid": name})
+            {"env": short_name(env), "variant": variant, "seed": str(seed), "profile": cfg.profile, "grid": name,
+             "combou.matmul_precision": resolved})
 
     futures: dict[str, Any] = {}
     calls_by_key: dict[str, StageCall] = {}
@@ -257,6 +271,9 @@ def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple) ->
     tracker.log_metrics(run_id, final, step=last_epoch)
     for stage in ("train_combo", "train_dynamics", "train_reward"):
         tracker.set_tag(run_id, f"artifact.{stage}", calls[stage].key)
+        art = combo if stage == "train_combo" else store.get(stage, calls[stage].key, verify=False)
+        if art is not None:  # artifacts made before the setting existed ran in fp32
+            tracker.set_tag(run_id, f"matmul_precision.{stage}", art.manifest.get("matmul_precision", "highest"))
     if not tracker.client.list_artifacts(run_id, "models"):
         tracker.log_artifact(run_id, combo.file("policy.pt"), "models")
         for stage, fname in (("train_dynamics", "dynamics.pt"), ("train_reward", "reward.pt")):
@@ -268,12 +285,14 @@ def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple) ->
 
 
 @flow(name="combou-stage", log_prints=True, persist_result=False)
-def stage_flow(calls: list, force_keys: list[str], progress: bool = True) -> list[dict]:
+def stage_flow(calls: list, force_keys: list[str], progress: bool = True, device: str = "cpu", threads: int = 1,
+               matmul_precision: str = "highest") -> list[dict]:
     """Run the given stage calls (their inputs come from cache), forcing `force_keys`."""
     lifecycle.arm()
     logger = log  # plain logging: one line per stage, whatever Prefect's own log level
     home = str(combou_home())
-    base = {"home": home, "device": "cpu", "threads": 1, "progress": progress, "run_id": None}
+    base = {"home": home, "device": device, "threads": threads, "progress": progress, "run_id": None,
+            "matmul_precision": matmul_precision}
     out, futures = [], {}
     for top in calls:
         for c in top.walk():
@@ -304,5 +323,7 @@ def rerun_stages(cfg: PipelineConfig, envs: list[str], variants: list[str], seed
 
         raise CombouError(f"stage {stage} is not part of these runs (label_unlabeled runs for b2 and v3 only)")
     with _flow_api():
-        results = stage_flow(calls=list(targets.values()), force_keys=sorted(targets), progress=progress)
+        results = stage_flow(calls=list(targets.values()), force_keys=sorted(targets), progress=progress,
+                             device=cfg.run.device, threads=cfg.run.threads or 1,
+                             matmul_precision=cfg.run.matmul_precision)
     return [r for r in results if r["key"] in targets]

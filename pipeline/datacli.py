@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from combou_core.envs import resolve_env_id, short_name
+from combou_core.precision import check_setting
 from pipeline import expert as expert_mod
 from pipeline.dataset import (DATASET_STAGE, DataError, dataset_key, find_dataset_artifact, save_dataset_artifact)
 from pipeline.store import ArtifactStore, file_digest
@@ -64,6 +65,8 @@ def register(subparsers) -> None:
     t.add_argument("--steps", type=_positive_int, default=1_000_000)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", type=Path, default=expert_mod.SHIPPED_DIR, help="output directory (default: shipped)")
+    t.add_argument("--matmul-precision", default="auto",
+                   help="highest | bf16 | auto: the SAC updates' float32 matmuls (combou_core/precision.py)")
     t.set_defaults(func=cmd_expert_train)
 
 
@@ -153,10 +156,12 @@ def cmd_show(args) -> int:
 
 def cmd_expert_train(args) -> int:
     env_id = resolve_env_id(args.env)
+    check_setting(args.matmul_precision, "--matmul-precision")
     store = ArtifactStore()
     # The checkpoint lives in the store's scratch space, so a killed run resumes where it stopped.
     ckpt = store.scratch_dir("expert", f"{short_name(env_id)}-s{args.seed}") / "checkpoint.pt"
-    card = expert_mod.train_expert(env_id, args.steps, Path(args.out), ckpt, seed=args.seed)
+    card = expert_mod.train_expert(env_id, args.steps, Path(args.out), ckpt, seed=args.seed,
+                                   matmul_precision=args.matmul_precision)
     if card:
         print(f"expert {env_id}: eval return {card['eval_return']:.1f}, sampled return "
               f"{card['sampled_return']:.1f} -> {Path(args.out) / short_name(env_id)}.pt")

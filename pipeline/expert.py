@@ -21,6 +21,7 @@ from combou_core.envs import env_spec, resolve_env_id, short_name
 from combou_core.evaluation import evaluate
 from combou_core.nets import TanhGaussianActor
 from combou_core.online import OnlineRun
+from combou_core import precision
 
 SHIPPED_DIR = Path(__file__).parent / "experts"
 
@@ -74,12 +75,19 @@ def train_expert(
     final_eval_episodes: int = 20,
     log: Callable[[str], None] = print,
     cfg: OnlineSACConfig = EXPERT_SAC,
+    matmul_precision: str = "auto",
 ) -> dict:
     """Train (resuming from `checkpoint` if present). After each evaluation that beats the best so
     far, the actor is re-evaluated on `final_eval_episodes` episodes and saved to `out_dir` with its card:
     a run stopped at any time leaves its best expert so far."""
     env_id = resolve_env_id(env)
     cfg = cfg.replace(total_steps=steps)
+    prec = precision.resolve(matmul_precision, "online_sac")
+    with precision.matmul_precision(prec):
+        return _train(env_id, steps, out_dir, checkpoint, seed, final_eval_episodes, log, cfg, prec)
+
+
+def _train(env_id, steps, out_dir, checkpoint, seed, final_eval_episodes, log, cfg, prec) -> dict:
     run = OnlineRun(env_id, cfg, seed=seed, checkpoint=checkpoint)
     if run.resumed_from:
         log(f"resuming {env_id} expert from step {run.resumed_from}")
@@ -102,7 +110,7 @@ def train_expert(
                     "eval_normalized_score": full.get("eval/normalized_score"),
                     "eval_episodes": final_eval_episodes, "eval_policy": "deterministic (tanh of mean)",
                     "sampled_return": sampled["eval/return"], "sampled_return_std": sampled["eval/return_std"],
-                    "config": cfg.to_dict(),
+                    "config": cfg.to_dict(), "matmul_precision": prec,
                     "command": f"combou expert train --env {name} --steps {steps} --seed {seed}",
                     "torch": torch.__version__,
                 }
