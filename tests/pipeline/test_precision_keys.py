@@ -1,0 +1,52 @@
+"""The matmul precision and the artifact keys: a setting never changes the keys of fp32 runs or of
+parts whose bf16 parity is shown; bf16 without shown parity is another experiment, with its own keys."""
+
+from __future__ import annotations
+
+import pytest
+
+from combou_core import precision
+from combou_core.variants import VARIANTS
+from pipeline.config import load_config
+from pipeline.stages import TRAINING_STAGES, plan_run
+from pipeline.store import ArtifactStore
+
+# Keys of artifacts a store made before the setting existed holds (the study profile's, computed with
+# the code of commit 26c3d56): a change that moved them would recompute a whole study.
+STUDY_KEYS = {("hopper", "b1", 0, "train_dynamics"): "cc2e21582abfa2576b3d",
+              ("hopper", "b1", 0, "train_reward"): "16031ae6c781f0873faf",
+              ("hopper", "b1", 0, "train_combo"): "14db9ce6e9f29e085c9c",
+              ("hopper", "v3", 0, "label_unlabeled"): "28caa0c3b1b9939a1b7c",
+              ("walker2d", "v3", 1, "train_combo"): "ecba809d95f4e172e4af"}
+
+
+def _keys(tmp_path, setting: str, profile: str = "study") -> dict:
+    cfg = load_config(profile, overrides=(f"run.matmul_precision={setting}",))
+    store = ArtifactStore(tmp_path)
+    return {(e, v, s, stage): c.key for e in ("hopper", "walker2d") for v in ("b1", "v3") for s in (0, 1)
+            for stage, c in plan_run(cfg, e, VARIANTS[v], s, store).items()}
+
+
+@pytest.mark.parametrize("amx", [False, True])
+@pytest.mark.parametrize("setting", ["highest", "auto"])
+def test_fp32_and_auto_keep_the_keys_of_existing_artifacts(setting, amx, tmp_path, monkeypatch):
+    monkeypatch.setattr(precision, "amx_supported", lambda: amx)
+    keys = _keys(tmp_path, setting)
+    for k, key in STUDY_KEYS.items():
+        assert keys[k] == key, k
+
+
+def test_bf16_without_shown_parity_gets_keys_of_its_own(tmp_path, monkeypatch):
+    monkeypatch.setattr(precision, "amx_supported", lambda: True)
+    monkeypatch.setattr(precision, "BF16_PARITY", {})
+    fp32, bf16 = _keys(tmp_path, "highest"), _keys(tmp_path, "bf16")
+    for k in fp32:
+        stage = k[3]
+        moved = stage in TRAINING_STAGES or stage in ("label_unlabeled", "evaluate")  # and what reads them
+        assert (fp32[k] != bf16[k]) == moved, k
+
+
+def test_bf16_with_shown_parity_shares_the_fp32_artifacts(tmp_path, monkeypatch):
+    monkeypatch.setattr(precision, "amx_supported", lambda: True)
+    monkeypatch.setattr(precision, "BF16_PARITY", {s: "measured" for s in TRAINING_STAGES})
+    assert _keys(tmp_path, "bf16") == _keys(tmp_path, "highest")
