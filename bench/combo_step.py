@@ -306,7 +306,8 @@ def main() -> None:
         if compare_d3rlpy.available():
             for t in args.threads:
                 # ours at the last precision benchmarked (bf16 on an AMX CPU); d3rlpy at torch's fp32
-                d3[str(t)] = r = compare_d3rlpy.compare(t, args.d3rlpy_rounds, args.steps, precision=args.precisions[-1])
+                d3[str(t)] = r = compare_d3rlpy.compare(t, args.d3rlpy_rounds, args.steps, precision=args.precisions[-1],
+                                                        clock=args.clock)
                 print(f"vs d3rlpy 1.1.1 at its settings, {t} thread(s), alternating A/B x {args.d3rlpy_rounds}: "
                       f"ours ({r['ours_precision']}) {r['ours_ms']:.1f} ms, d3rlpy {r['d3rlpy_ms']:.1f} ms -> {r['ratio_vs_d3rlpy']:.2f}x "
                       f"(rounds {r['ratio_rounds']}); matmul {r['matmul_gflops']:.1f} GFLOP/s")

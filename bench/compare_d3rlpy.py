@@ -50,17 +50,20 @@ def matmul_rate(threads: int) -> dict:
     return {"step_shape_gflops": t.measure()["gflops"], "mm1024_gflops": big_mm_gflops()}
 
 
-def compare(threads: int, rounds: int, steps: int, warmup: int = 5, precision: str = "auto") -> dict:
+def compare(threads: int, rounds: int, steps: int, warmup: int = 5, precision: str = "auto",
+            clock: str = "wall") -> dict:
     """`precision`: ours at this matmul precision (`auto`: what a run gets on this CPU; d3rlpy runs
     torch's default, fp32)."""
+    import benchlib
     from combou_core.precision import resolve
 
+    benchlib.use_clock(clock)  # the matmul rate measured between rounds too
     ours_precision = resolve(precision, "train_combo")
     ours_cmd = [sys.executable, str(HERE / "combo_step.py"), "--worker", "--threads", str(threads),
                 "--configs", "d3rlpy", "--steps", str(steps), "--rounds", "1", "--warmup", str(warmup), "--no-flops",
-                "--precisions", ours_precision]
+                "--precisions", ours_precision, "--clock", clock]
     theirs_cmd = [str(D3RLPY_PY), str(HERE / "d3rlpy_step.py"), "--threads", str(threads), "--steps", str(steps),
-                  "--rounds", "1", "--warmup", str(warmup)]
+                  "--rounds", "1", "--warmup", str(warmup), "--clock", clock]
     ours, theirs, ratios, rates = [], [], [], []
     for _ in range(rounds):
         rates.append(matmul_rate(threads))
@@ -73,6 +76,7 @@ def compare(threads: int, rounds: int, steps: int, warmup: int = 5, precision: s
     from benchlib import load_note, median
 
     return {"threads": threads, "rounds": rounds, "steps_per_round": steps, "ours_precision": ours_precision,
+            "clock": clock,
             "ours_ms": median(ours), "d3rlpy_ms": median(theirs), "ratio_vs_d3rlpy": median(ratios),
             "ours_rounds_ms": [round(x, 1) for x in ours], "d3rlpy_rounds_ms": [round(x, 1) for x in theirs],
             "ratio_rounds": [round(x, 3) for x in ratios],
@@ -88,13 +92,16 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--precision", default="auto", choices=("highest", "bf16", "auto"),
                    help="our matmul precision (combou_core/precision.py; d3rlpy runs fp32)")
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                   help="cpu: each process's CPU time (1 thread on a shared machine; on more threads it is "
+                        "work, not speed)")
     args = p.parse_args()
     if not available():
         print(json.dumps({"ratio_vs_d3rlpy": None, "error": f"{D3RLPY_PY} missing: run bash bench/setup_d3rlpy.sh"}))
         return
     res = {}
     for t in args.threads:
-        r = compare(t, args.rounds, args.steps, precision=args.precision)
+        r = compare(t, args.rounds, args.steps, precision=args.precision, clock=args.clock)
         res[str(t)] = r
         print(f"{t} thread(s): ours ({r['ours_precision']}) {r['ours_ms']:.1f} ms/step, d3rlpy 1.1.1 {r['d3rlpy_ms']:.1f} ms/step -> "
               f"{r['ratio_vs_d3rlpy']:.2f}x (rounds {r['ratio_rounds']}); matmul {r['matmul_gflops']:.1f} GFLOP/s "

@@ -50,7 +50,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=20, help="updates per timing round")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall", help="cpu: this process's CPU time")
     args = p.parse_args()
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
 
     import torch
 
@@ -75,11 +77,11 @@ def main() -> None:
         step()
     times = []
     for _ in range(args.rounds):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(args.steps):
             step()
-        times.append((time.perf_counter() - t0) / args.steps)
-    out = {"impl": "d3rlpy", "d3rlpy": d3rlpy.__version__, "torch": torch.__version__, "threads": args.threads,
+        times.append((clock() - t0) / args.steps)
+    out = {"impl": "d3rlpy", "d3rlpy": d3rlpy.__version__, "torch": torch.__version__, "threads": args.threads, "clock": args.clock,
            "ms_per_step": 1e3 * median(times), "ms_rounds": [round(1e3 * t, 2) for t in times],
            "steps_per_s": 1.0 / median(times), "load": load_note(),
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default")}
