@@ -105,7 +105,11 @@ class _ReluEnsembleQ(torch.autograd.Function):
         E = grad_q.shape[0]
         w_head = Ws[-1].view(E, -1)
         scale = w_head.unsqueeze(1)  # (E, 1, H_L): the head weights, folded into the last hidden layer
-        gW = [torch.zeros_like(W) if need[1 + 2 * i] else None for i, W in enumerate(Ws[:-1])]
+        # Weight gradients sum over chunks: the first chunk's GEMM writes them, later chunks' GEMMs go
+        # to a scratch tensor that is then added (oneDNN's accumulating bf16 GEMM, baddbmm_, ran 362
+        # GF/s against 432 for bmm + add_ at (2, 256, 1024) x (2, 1024, 256); fp32 110 against 116).
+        gW = [torch.empty_like(W) if need[1 + 2 * i] else None for i, W in enumerate(Ws[:-1])]
+        scratch = [torch.empty_like(W) if len(chunks) > 1 and need[1 + 2 * i] else None for i, W in enumerate(Ws[:-1])]
         gb = [torch.zeros(E, 1, W.shape[2], dtype=W.dtype, device=W.device) if need[2 + 2 * i] else None
               for i, W in enumerate(Ws[:-1])]
         W_t = [W.transpose(1, 2) for W in Ws[:-1]]
@@ -124,7 +128,10 @@ class _ReluEnsembleQ(torch.autograd.Function):
             for i in range(L - 1, -1, -1):  # layer i maps acts[i] -> acts[i + 1]
                 h_in = acts[i]
                 if gW[i] is not None:
-                    gW[i].baddbmm_(h_in.transpose(1, 2), g)
+                    if c == 0:
+                        torch.bmm(h_in.transpose(1, 2), g, out=gW[i])
+                    else:
+                        gW[i].add_(torch.bmm(h_in.transpose(1, 2), g, out=scratch[i]))
                 if gb[i] is not None:
                     gb[i] += g.sum(1, keepdim=True)
                 if i > 0:
