@@ -15,6 +15,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .precision import matmul_precision
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -122,7 +124,10 @@ class _ReluEnsembleQ(torch.autograd.Function):
             top = acts[-1]
             gq = grad_q[:, s:t].unsqueeze(1).contiguous()  # (E, 1, rows)
             if g_head is not None:
-                g_head.baddbmm_(gq, top)  # dwᵀ += dQᵀh
+                # dwᵀ += dQᵀh, a one-row GEMM, always in fp32: AMX tiles are 16 rows high, and oneDNN's
+                # bf16 path took 0.89 ms per 4096-row pass against 0.41 ms in fp32.
+                with matmul_precision("highest"):
+                    g_head.baddbmm_(gq, top)
             # dL/dpre of the last hidden layer, over w: the ReLU mask applied to the broadcast dL/dQ.
             g = torch.ops.aten.threshold_backward(gq.transpose(1, 2).expand(E, t - s, width), top, 0.0)
             for i in range(L - 1, -1, -1):  # layer i maps acts[i] -> acts[i + 1]
