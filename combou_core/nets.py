@@ -15,6 +15,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .precision import current as current_precision
 from .precision import matmul_precision
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -79,6 +80,7 @@ class _ReluEnsembleQ(torch.autograd.Function):
         xin = x.unsqueeze(0).expand(E, -1, -1) if x.dim() == 2 else x
         N = xin.shape[1]
         chunks = _row_chunks(N, E, Ws)
+        bf16 = current_precision() == "bf16"  # the GEMM forms oneDNN's bf16 path runs fastest (below)
         w_head_t = Ws[-1].transpose(1, 2)  # (E, 1, H_L)
         acts: list[torch.Tensor] = []  # per chunk: its input, then each hidden layer's output
         q_parts = []
@@ -86,11 +88,11 @@ class _ReluEnsembleQ(torch.autograd.Function):
             h = xin[:, s:t].contiguous()
             acts.append(h)
             for W, b in zip(Ws[:-1], bs[:-1]):
-                h = _add_relu_(torch.bmm(h, W), b)
+                h = _add_relu_(torch.bmm(h, W), b) if bf16 else torch.baddbmm(b, h, W).relu_()
                 acts.append(h)
             q_parts.append(torch.baddbmm(bs[-1], w_head_t, h.transpose(1, 2)).view(E, t - s))  # Qᵀ = wᵀhᵀ
         q = torch.cat(q_parts, 1)  # (E, N); a new tensor, not a view, so callers may modify it in place
-        ctx.shared_input, ctx.chunks = x.dim() == 2, chunks
+        ctx.shared_input, ctx.chunks, ctx.bf16 = x.dim() == 2, chunks, bf16
         ctx.save_for_backward(*acts, *params)
         return q
 
@@ -107,11 +109,13 @@ class _ReluEnsembleQ(torch.autograd.Function):
         E = grad_q.shape[0]
         w_head = Ws[-1].view(E, -1)
         scale = w_head.unsqueeze(1)  # (E, 1, H_L): the head weights, folded into the last hidden layer
-        # Weight gradients sum over chunks: the first chunk's GEMM writes them, later chunks' GEMMs go
-        # to a scratch tensor that is then added (oneDNN's accumulating bf16 GEMM, baddbmm_, ran 362
-        # GF/s against 432 for bmm + add_ at (2, 256, 1024) x (2, 1024, 256); fp32 110 against 116).
-        gW = [torch.empty_like(W) if need[1 + 2 * i] else None for i, W in enumerate(Ws[:-1])]
-        scratch = [torch.empty_like(W) if len(chunks) > 1 and need[1 + 2 * i] else None for i, W in enumerate(Ws[:-1])]
+        # Weight gradients sum over chunks. fp32: accumulating GEMMs (baddbmm_). bf16: the first chunk's
+        # GEMM writes them, later chunks' go to a scratch tensor that is then added (oneDNN's
+        # accumulating bf16 GEMM ran 362 GF/s against 432 for bmm + add_ at (2, 256, 1024) x (2, 1024, 256)).
+        bf16 = ctx.bf16 and len(chunks) > 1
+        gW = [(torch.empty_like if bf16 else torch.zeros_like)(W) if need[1 + 2 * i] else None
+              for i, W in enumerate(Ws[:-1])]
+        scratch = [torch.empty_like(W) if bf16 and need[1 + 2 * i] else None for i, W in enumerate(Ws[:-1])]
         gb = [torch.zeros(E, 1, W.shape[2], dtype=W.dtype, device=W.device) if need[2 + 2 * i] else None
               for i, W in enumerate(Ws[:-1])]
         W_t = [W.transpose(1, 2) for W in Ws[:-1]]
@@ -133,7 +137,9 @@ class _ReluEnsembleQ(torch.autograd.Function):
             for i in range(L - 1, -1, -1):  # layer i maps acts[i] -> acts[i + 1]
                 h_in = acts[i]
                 if gW[i] is not None:
-                    if c == 0:
+                    if not bf16:
+                        gW[i].baddbmm_(h_in.transpose(1, 2), g)
+                    elif c == 0:
                         torch.bmm(h_in.transpose(1, 2), g, out=gW[i])
                     else:
                         gW[i].add_(torch.bmm(h_in.transpose(1, 2), g, out=scratch[i]))
@@ -160,10 +166,11 @@ class _ReluEnsembleQ(torch.autograd.Function):
 
 
 def _add_relu_(x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """relu(x + bias) in place, in one pass over the GEMM's fresh (cache-resident) output. Per (2,
+    """relu(x + bias) in place, in one pass over a bf16 GEMM's fresh (cache-resident) output. Per (2,
     1024, 256) chunk, 1 thread, Intel Xeon (Sapphire Rapids): bmm + this 0.72 ms against
-    baddbmm + relu_ 0.97 ms in bf16 (oneDNN's bias-initialised accumulation is slow), 2.10 against
-    2.27 in fp32."""
+    baddbmm + relu_ 0.97 ms (oneDNN's bias-initialised bf16 accumulation is slow). fp32 keeps
+    baddbmm + relu_: its arithmetic stays what it was, and on the AMD Zen 1 this form measured 1%
+    slower in fp32 (bench/RESULTS.md, session 4)."""
     return torch.ops.aten._add_relu_(x, bias)
 
 
