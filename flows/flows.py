@@ -31,7 +31,8 @@ from combou_core.envs import short_name  # noqa: E402
 from combou_core.errors import CombouError  # noqa: E402
 from combou_core.variants import PAPER_VARIANTS, VARIANTS, VariantSpec  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
-from pipeline.stages import POLICY_STAGES, StageCall, StageContext, plan_calls, plan_run, policy_call, run_stage  # noqa: E402
+from pipeline.stages import (POLICY_STAGES, TRAINING_STAGES, StageCall, StageContext, plan_calls,  # noqa: E402
+                             plan_run, policy_call, run_stage, stage_precision)
 from pipeline.sweep import Sweep, SweepPoint  # noqa: E402
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 
@@ -70,6 +71,7 @@ def stage_task(call: StageCall, settings: dict) -> dict:
     if settings.get("run_id"):
         tracker_logger = EpochLogger(settings["tracking_uri"], settings["experiment"], settings["run_id"])
     ctx = StageContext(ArtifactStore(Path(settings["home"])), settings["device"], settings["threads"],
+                       matmul_precision=settings.get("matmul_precision", "highest"),
                        on_epoch=tracker_logger, progress=settings.get("progress", True))
     try:
         res = run_stage(call, ctx, force=settings.get("force", False))
@@ -117,11 +119,13 @@ class GridOutcome:
 
 
 def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[int], name: str = "combou",
-         runner: str = "local", workers: int = 1, address: Optional[str] = None,
+         runner: str = "local", workers: Optional[int] = None, address: Optional[str] = None,
          force_stages: tuple[str, ...] = (), force_scope: Optional[dict] = None, downstream: bool = False,
          progress: bool = True, sweep: Optional[Sweep] = None) -> GridOutcome:
     """Plan the grid (raising on any bad input before compute starts), then run the flow. With a
-    `sweep`, every (env, variant, seed) runs at each of its points (`cfg` is their base)."""
+    `sweep`, every (env, variant, seed) runs at each of its points (`cfg` is their base). `workers`
+    None and `cfg.run.threads` None are chosen for this machine (flows/parallelism.py)."""
+    from .parallelism import choose_parallelism, grid_width, usable_cores
     from .runners import make_task_runner
 
     store = ArtifactStore()
@@ -131,12 +135,17 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     force_keys = _force_keys(plans, force_stages, force_scope or {}, downstream)
     if any("render" in calls for calls in plans.values()):
         _require_gl()
-    task_runner = make_task_runner(runner, workers, address, cfg.run.threads, device=cfg.run.device)
+    chosen = choose_parallelism(grid_width(plans), runner, cfg.run.device, usable_cores(), workers,
+                                cfg.run.threads, address)
+    if (workers, cfg.run.threads) != chosen:
+        log.info("%d worker(s) x %d thread(s) (flows/parallelism.py; --workers and run.threads set them)", *chosen)
+    workers, threads = chosen
+    task_runner = make_task_runner(runner, workers, address, threads, device=cfg.run.device)
     f = grid_flow.with_options(task_runner=task_runner, flow_run_name=f"{name}")
     runs = [list(k) for k in plans]
     with _flow_api(lambda: Tracker(name)):  # MLflow's import and store setup while the API boots
         return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress,
-                 sweep_axes=[[k, list(v)] for k, v in sweep.axes])
+                 sweep_axes=[[k, list(v)] for k, v in sweep.axes], threads=threads)
 
 
 def _plan_grid(points: list[SweepPoint], envs: list[str], variants: list[str], seeds: list[int],
@@ -197,7 +206,7 @@ def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: b
 
 @flow(name="combou-grid", log_prints=True, persist_result=False)
 def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], progress: bool = True,
-              sweep_axes: Optional[list] = None) -> GridOutcome:
+              sweep_axes: Optional[list] = None, threads: int = 1) -> GridOutcome:
     lifecycle.arm()  # SIGINT/SIGTERM stop the launch, not Prefect's handler (which waits for the stages)
     t0 = time.time()
     logger = log  # plain logging: one line per stage, whatever Prefect's own log level
@@ -213,14 +222,18 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
     envs = sorted({k[0] for k in plans})
     variants = sorted({k[1] for k in plans})
     seeds = sorted({k[2] for k in plans})
+    # What run.matmul_precision resolves to here, per training stage (each stage's manifest, and its
+    # run's `matmul_precision.<stage>` tag at the end, record what the stage itself ran with).
+    resolved = ",".join(f"{s}={stage_precision(s, cfg.run.matmul_precision, cfg.run.device)}" for s in TRAINING_STAGES)
     parent_params = flatten(cfg.to_dict())
     if sweep.axes:  # the whole definition, for the record and the report's axis order
         parent_params["sweep"] = sweep.definition()
     parent = tracker.start_parent(name, parent_params, {
         "profile": cfg.profile, "envs": ",".join(envs), "variants": ",".join(variants),
-        "seeds": ",".join(map(str, seeds)), "combou.home": home})
-    base = {"home": home, "device": cfg.run.device, "threads": cfg.run.threads, "tracking_uri": tracker.uri,
-            "experiment": name, "progress": progress, "launcher_pid": os.getpid()}
+        "seeds": ",".join(map(str, seeds)), "combou.home": home, "combou.matmul_precision": resolved})
+    base = {"home": home, "device": cfg.run.device, "threads": threads, "tracking_uri": tracker.uri,
+            "experiment": name, "progress": progress, "launcher_pid": os.getpid(),
+            "matmul_precision": cfg.run.matmul_precision}
     children: dict[tuple, str] = {}
     for (env, variant, seed, i), calls in plans.items():
         spec: VariantSpec = VARIANTS[variant]
@@ -233,7 +246,8 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
             parent, run_name, identity, params,
             {"env": short_name(env), "variant": variant, "seed": str(seed), "profile": cfg.profile, "grid": name,
              "learner": spec.learner, "model_based": str(spec.uses_model).lower(),
-             "family": "paper" if variant in PAPER_VARIANTS else "baseline", **point.tags})
+             "family": "paper" if variant in PAPER_VARIANTS else "baseline",
+             "combou.matmul_precision": resolved, **point.tags})
 
     # A stage's log line names the sweep points it serves when it does not serve them all.
     serves: dict[str, set] = defaultdict(set)
@@ -323,6 +337,9 @@ def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple, po
     tracker.log_metrics(run_id, final, step=last_epoch)
     for stage in (pol.stage, *models):
         tracker.set_tag(run_id, f"artifact.{stage}", calls[stage].key)
+        art = policy if stage == pol.stage else store.get(stage, calls[stage].key, verify=False)
+        if art is not None:  # artifacts made before the setting existed ran in fp32
+            tracker.set_tag(run_id, f"matmul_precision.{stage}", art.manifest.get("matmul_precision", "highest"))
     if "render" in calls:  # the videos of the final policy, under the names `combou render` gives them
         rendered = store.get("render", calls["render"].key, verify=False)
         assert rendered is not None
@@ -341,13 +358,14 @@ def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple, po
 
 
 @flow(name="combou-stage", log_prints=True, persist_result=False)
-def stage_flow(calls: list, force_keys: list[str], progress: bool = True) -> list[dict]:
+def stage_flow(calls: list, force_keys: list[str], progress: bool = True, device: str = "cpu", threads: int = 1,
+               matmul_precision: str = "highest") -> list[dict]:
     """Run the given stage calls (their inputs come from cache), forcing `force_keys`."""
     lifecycle.arm()
     logger = log  # plain logging: one line per stage, whatever Prefect's own log level
     home = str(combou_home())
-    base = {"home": home, "device": "cpu", "threads": 1, "progress": progress, "run_id": None,
-            "launcher_pid": os.getpid()}
+    base = {"home": home, "device": device, "threads": threads, "progress": progress, "run_id": None,
+            "launcher_pid": os.getpid(), "matmul_precision": matmul_precision}
     out, futures = [], {}
     for top in calls:
         for c in top.walk():
@@ -383,5 +401,7 @@ def rerun_stages(cfg: PipelineConfig, envs: list[str], variants: list[str], seed
         raise CombouError(f"stage {stage} is not part of these runs (label_unlabeled runs for b2 and v3 only; "
                           f"train_dynamics and train_reward not for cql, cql_uds, cds_uds, bc; train_bc for bc only)")
     with _flow_api():
-        results = stage_flow(calls=list(targets.values()), force_keys=sorted(targets), progress=progress)
+        results = stage_flow(calls=list(targets.values()), force_keys=sorted(targets), progress=progress,
+                             device=cfg.run.device, threads=cfg.run.threads or 1,
+                             matmul_precision=cfg.run.matmul_precision)
     return [r for r in results if r["key"] in targets]

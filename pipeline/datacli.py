@@ -66,6 +66,8 @@ def register(subparsers) -> None:
     t.add_argument("--out", type=Path, default=None, help="output directory (default: the shipped experts)")
     t.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override the SAC settings, e.g. start_steps=1000 or sac.batch_size=128")
+    t.add_argument("--matmul-precision", default="auto",
+                   help="highest | bf16 | auto: the SAC updates' float32 matmuls (combou_core/precision.py)")
     t.set_defaults(func=cmd_expert_train)
     m = esub.add_parser("medium", help="train a medium policy: the expert's SAC stopped near a third of its return")
     m.add_argument("--env", required=True)
@@ -174,6 +176,9 @@ def cmd_expert_train(args) -> int:
     from pipeline import expert as expert_mod
 
     env_id = resolve_env_id(args.env)
+    from combou_core.precision import check_setting
+
+    check_setting(args.matmul_precision, "--matmul-precision")
     out = Path(args.out) if args.out is not None else expert_mod.SHIPPED_DIR
     cfg = expert_mod.expert_config(tuple(args.set or ()))
     store = ArtifactStore()
@@ -185,7 +190,7 @@ def cmd_expert_train(args) -> int:
     ckpt = store.scratch_dir("expert", key) / "checkpoint.pt"
     stop = getattr(args, "stop", None)  # set by SIGINT / SIGTERM under the main CLI
     card = expert_mod.train_expert(env_id, args.steps, out, ckpt, seed=args.seed, cfg=cfg,
-                                   should_stop=stop)
+                                   should_stop=stop, matmul_precision=args.matmul_precision)
     if stop:
         return 128 + stop.signum
     if card:

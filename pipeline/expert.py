@@ -30,6 +30,7 @@ from combou_core.envs import env_spec, resolve_env_id, short_name
 from combou_core.evaluation import evaluate
 from combou_core.nets import TanhGaussianActor
 from combou_core.online import OnlineRun
+from combou_core import precision
 
 SHIPPED_DIR = Path(__file__).parent / "experts"
 MEDIUM_DIR = SHIPPED_DIR / "medium"
@@ -122,6 +123,7 @@ def train_expert(
     log: Callable[[str], None] = print,
     cfg: OnlineSACConfig = EXPERT_SAC,
     should_stop: Optional[Callable[[], bool]] = None,
+    matmul_precision: str = "auto",
 ) -> dict:
     """Train (resuming from `checkpoint` if present). After each evaluation that beats the best so
     far, the actor is re-evaluated on `final_eval_episodes` episodes and saved to `out_dir` with its card:
@@ -129,6 +131,12 @@ def train_expert(
     stops at the next episode end, checkpointed there."""
     env_id = resolve_env_id(env)
     cfg = cfg.replace(total_steps=steps)
+    prec = precision.resolve(matmul_precision, "online_sac")
+    with precision.matmul_precision(prec):
+        return _train(env_id, steps, out_dir, checkpoint, seed, final_eval_episodes, log, cfg, prec)
+
+
+def _train(env_id, steps, out_dir, checkpoint, seed, final_eval_episodes, log, cfg, prec) -> dict:
     run = OnlineRun(env_id, cfg, seed=seed, checkpoint=checkpoint)
     sets = "".join(f" --set {item}" for item in config_overrides(cfg))
     if run.resumed_from:
@@ -154,7 +162,7 @@ def train_expert(
                     "eval_normalized_score": full.get("eval/normalized_score"),
                     "eval_episodes": final_eval_episodes, "eval_policy": "deterministic (tanh of mean)",
                     "sampled_return": sampled["eval/return"], "sampled_return_std": sampled["eval/return_std"],
-                    "config": cfg.to_dict(),
+                    "config": cfg.to_dict(), "matmul_precision": prec,
                     "command": f"combou expert train --env {name} --steps {steps} --seed {seed}{sets}",
                     "torch": torch.__version__,
                 }

@@ -14,7 +14,10 @@ A `StageCall` is one stage with its config and its input calls; its key (the art
 stage name and version, the config and the input keys, so a plan's keys are known before anything runs
 and a grid can share every artifact that several runs need (the L∪U dynamics model serves b2, v1, v2
 and v3 of one seed). `run_stage` computes a call under a cross-process file lock, or finds it cached.
-Device and thread settings are not in the keys: they change speed, not the experiment.
+Device and thread settings are not in the keys: they change speed, not the experiment. Nor is the
+matmul precision of a training stage whose bf16 learning parity is shown (`combou_core/precision.py`);
+a stage run in bf16 without it gets `matmul_precision` in its config, and so another key. Every
+manifest records the precision its stage ran with.
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ from combou_core.errors import CombouError
 from combou_core.evaluation import discounted_returns, evaluate, final_and_best
 from combou_core.labeling import rewards_for
 from combou_core.nets import TanhGaussianActor
+from combou_core import precision
 from combou_core.variants import VariantSpec
 
 from .config import PipelineConfig
@@ -92,6 +96,7 @@ class StageContext:
     store: ArtifactStore
     device: str = "cpu"
     threads: int = 1
+    matmul_precision: str = "highest"  # the setting (run.matmul_precision); each stage resolves it
     on_epoch: Optional[Callable[[str, dict], None]] = None  # (stage, metrics) for live tracking
     progress: bool = True
 
@@ -347,6 +352,15 @@ def compute_render(call, inputs, out, ctx, scratch) -> dict:
     return {"render/frames": info["frames"], "render/return": float(np.mean(info["returns"]))}
 
 
+# The stages whose GEMMs run at `run.matmul_precision`; the others (data, labels, evaluation) in fp32.
+TRAINING_STAGES = ("train_dynamics", "train_reward", "train_combo")
+
+
+def stage_precision(stage: str, setting: str, device: str) -> str:
+    """The matmul precision `stage` runs with here: `highest` or `bf16`."""
+    return precision.resolve(setting, stage, device) if stage in TRAINING_STAGES else "highest"
+
+
 STAGES: dict[str, Stage] = {
     "dataset": Stage(1, compute_dataset),
     "split": Stage(1, compute_split),
@@ -446,6 +460,8 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
     env_id = resolve_env_id(env)
     name = short_name(env_id)
     cfg = cfg.for_env(name)
+    # {} unless a stage runs in bf16 without shown parity (then the precision is part of its key).
+    prec = {s: precision.key_entry(cfg.run.matmul_precision, s, cfg.run.device) for s in TRAINING_STAGES}
     d = cfg.data
     label = f"{name}/{variant.name}/s{seed}"
     lab = dataset_call(d.labeled_source, env_id, d.n_labeled, d.seed, store, "labeled")
@@ -456,13 +472,13 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
     policy_inputs: list[tuple[str, StageCall]] = [("split", split)]
     if variant.dynamics_data:  # empty for a variant with no model share (CQL, BC)
         calls["train_dynamics"] = dyn = StageCall(
-            "train_dynamics", {"model": cfg.dynamics.to_dict(), "sources": sorted(variant.dynamics_data), "seed": seed},
-            (("split", split),), label=f"{name}/s{seed}/P[{'+'.join(sorted(variant.dynamics_data))}]")
+            "train_dynamics", {"model": cfg.dynamics.to_dict(), "sources": sorted(variant.dynamics_data), "seed": seed,
+             **prec["train_dynamics"]}, (("split", split),), label=f"{name}/s{seed}/P[{'+'.join(sorted(variant.dynamics_data))}]")
         policy_inputs.append(("dynamics", dyn))
     if variant.reward_data:
         calls["train_reward"] = rew = StageCall(
-            "train_reward", {"model": cfg.reward.to_dict(), "sources": sorted(variant.reward_data), "seed": seed},
-            (("split", split),), label=f"{name}/s{seed}/R[{'+'.join(sorted(variant.reward_data))}]")
+            "train_reward", {"model": cfg.reward.to_dict(), "sources": sorted(variant.reward_data), "seed": seed,
+             **prec["train_reward"]}, (("split", split),), label=f"{name}/s{seed}/R[{'+'.join(sorted(variant.reward_data))}]")
         policy_inputs.append(("reward", rew))
         if variant.u_rewards == "predicted":
             labels = StageCall("label_unlabeled", {"u_rewards": "predicted"}, (("split", split), ("reward", rew)),
@@ -474,7 +490,8 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
                                         "env": env_id, "seed": seed}, tuple(policy_inputs), label=label)
         ev_input = ("policy", policy)
     else:
-        combo_cfg = {"combo": cfg.combo.to_dict(), "variant": variant.to_dict(), "env": env_id, "seed": seed}
+        combo_cfg = {"combo": cfg.combo.to_dict(), "variant": variant.to_dict(), "env": env_id, "seed": seed,
+                     **prec["train_combo"]}
         if variant.u_filter == "cds":  # only the filtering variants' keys hold the filter's settings
             combo_cfg["cds"] = cfg.cds.to_dict()
         policy = StageCall("train_combo", combo_cfg, tuple(policy_inputs), label=label)
@@ -546,9 +563,12 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
         # the worker (thread, process, Dask or Ray), only on the stage's config and inputs.
         torch.manual_seed(int(key[:15], 16))
         scratch = store.scratch_dir(call.stage, key)
+        # A key that holds the precision (bf16 without shown parity) fixes it; else the setting decides.
+        prec = call.config.get("matmul_precision") or stage_precision(call.stage, ctx.matmul_precision, ctx.device)
         manifest = {"version": STAGES[call.stage].version, "config": call.config, "name": call.label,
-                    "inputs": {n: c.key for n, c in call.inputs}, "versions": _versions()}
-        with store.writer(call.stage, key, manifest) as out:
+                    "inputs": {n: c.key for n, c in call.inputs}, "versions": _versions(),
+                    "matmul_precision": prec}
+        with store.writer(call.stage, key, manifest) as out, precision.matmul_precision(prec):
             metrics = STAGES[call.stage].compute(call, inputs, out, ctx, scratch)
             manifest["metrics"] = metrics
             manifest["seconds"] = time.time() - t0
