@@ -173,11 +173,10 @@ def cmd_show(args) -> int:
 
 def cmd_expert_train(args) -> int:
     from combou_core.envs import resolve_env_id, short_name
+    from combou_core.precision import check_setting
     from pipeline import expert as expert_mod
 
     env_id = resolve_env_id(args.env)
-    from combou_core.precision import check_setting
-
     check_setting(args.matmul_precision, "--matmul-precision")
     out = Path(args.out) if args.out is not None else expert_mod.SHIPPED_DIR
     cfg = expert_mod.expert_config(tuple(args.set or ()))
