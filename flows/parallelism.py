@@ -41,7 +41,10 @@ def choose_parallelism(width: int, runner: str, device: str, cores: int, workers
 
 def grid_width(plans: dict) -> int:
     """Stages a grid can run at once: its distinct dynamics + reward models (trained side by side),
-    or its distinct COMBO runs, whichever is more. `plans`: plan_run's calls per run."""
-    models = {c.key for calls in plans.values() for s in ("train_dynamics", "train_reward") for c in [calls[s]]}
-    runs = {calls["train_combo"].key for calls in plans.values()}
+    or its distinct policy runs (COMBO, CQL or BC), whichever is more. `plans`: plan_run's calls per
+    run; model-free runs have no model stages."""
+    from pipeline.stages import policy_call
+
+    models = {calls[s].key for calls in plans.values() for s in ("train_dynamics", "train_reward") if s in calls}
+    runs = {policy_call(calls).key for calls in plans.values()}
     return max(len(models), len(runs), 1)
