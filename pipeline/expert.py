@@ -133,10 +133,10 @@ def train_expert(
     cfg = cfg.replace(total_steps=steps)
     prec = precision.resolve(matmul_precision, "online_sac")
     with precision.matmul_precision(prec):
-        return _train(env_id, steps, out_dir, checkpoint, seed, final_eval_episodes, log, cfg, prec)
+        return _train(env_id, steps, out_dir, checkpoint, seed, final_eval_episodes, log, cfg, prec, should_stop)
 
 
-def _train(env_id, steps, out_dir, checkpoint, seed, final_eval_episodes, log, cfg, prec) -> dict:
+def _train(env_id, steps, out_dir, checkpoint, seed, final_eval_episodes, log, cfg, prec, should_stop=None) -> dict:
     run = OnlineRun(env_id, cfg, seed=seed, checkpoint=checkpoint)
     sets = "".join(f" --set {item}" for item in config_overrides(cfg))
     if run.resumed_from:
