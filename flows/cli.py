@@ -234,9 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    for noisy in ("alembic", "mlflow", "httpx", "prefect"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
+    # our progress lines (the "combou" loggers) at INFO; every library's INFO chatter (PyOpenGL's
+    # OpenGL_accelerate line, alembic, mlflow, httpx, prefect) stays off stderr
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    logging.getLogger("combou").setLevel(logging.INFO)
     parser = build_parser()
     args = parser.parse_args(argv)
     # grid/run/stage: SIGINT and SIGTERM end the launch and every process it started; expert train:
