@@ -120,3 +120,12 @@ def test_an_n_labeled_sweep_shares_the_unlabeled_data(store):
     assert len(unlabeled) == 1 and len(labeled) == 3
     # the 10k point is the main grid's run: every key equal to the unswept study config's
     assert _keys(pts[1].config, store) == _keys(base, store)
+
+
+def test_a_yaml_config_file_holds_a_sweep_too(tmp_path):
+    f = tmp_path / "s.yaml"
+    f.write_text("combo:\n  epochs: 2\nsweep:\n  combo.cql_weight: [0.5, 5]\n  data:\n    n_labeled: [500]\n")
+    base = load_config("smoke", files=(str(f),), sweep_ok=True)
+    pts = load_sweep(files=(str(f),)).points(base)
+    assert [(p.config.combo.cql_weight, p.config.data.n_labeled, p.config.combo.epochs) for p in pts] == [
+        (0.5, 500, 2), (5.0, 500, 2)]
