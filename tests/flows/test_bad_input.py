@@ -49,7 +49,8 @@ CASES = [
     ("sweep-unknown-dataset", ["grid", "--sweep", "data.unlabeled_source=random,deadbeef"],
      "sweep point unlabeled_source=deadbeef: dataset 'deadbeef'"),
     ("sweep-replay-too-small", ["grid", "--sweep", "data.unlabeled_source=random,medium-replay", "--set",
-                                "data.n_unlabeled=50000000"], "sweep point unlabeled_source=medium-replay: data.unlabeled_source"),
+                                "data.n_unlabeled=50000000"], "sweep point unlabeled_source=medium-replay: data.unlabeled_source "
+                                "medium-replay with data.n_unlabeled 50000000: medium-replay for Hopper-v5 holds 62000"),
 ]
 
 
