@@ -35,7 +35,8 @@ def register(subparsers) -> None:
     g = dsub.add_parser("generate", help="collect a dataset in the env (random or expert policy)")
     g.add_argument("--env", required=True, help="hopper, walker2d or a gymnasium id")
     g.add_argument("--kind", required=True, choices=("random", "expert", "medium", "medium-replay", "medium-expert"))
-    g.add_argument("--n", type=_positive_int, default=1_000_000, help="transitions (default 1000000)")
+    g.add_argument("--n", type=_positive_int, default=None,
+                   help="transitions (default 1000000; medium-replay: the whole buffer)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--expert-dir", type=Path, default=None, help="expert directory (default: shipped experts)")
     g.set_defaults(func=cmd_generate)
@@ -94,7 +95,12 @@ def cmd_generate(args) -> int:
     env_id = resolve_env_id(args.env)
     if args.kind == "expert":
         expert_mod.load_expert(env_id, args.expert_dir)  # fails early, with the hint to train one
-    call = generation_call(env_id, args.kind, args.n, args.seed, args.expert_dir)
+    n = args.n
+    if n is None:
+        from pipeline.stages import medium_replay_size
+
+        n = medium_replay_size(env_id) if args.kind == "medium-replay" else 1_000_000
+    call = generation_call(env_id, args.kind, n, args.seed, args.expert_dir)
     res = run_stage(call, StageContext(ArtifactStore()))
     if res.cached:
         print(f"reusing stored dataset {call.label} ({res.path})")

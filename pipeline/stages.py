@@ -358,6 +358,9 @@ def medium_replay_size(env_id: str) -> int:
     from .expert import MEDIUM_DIR
 
     _, card = expert_paths(env_id, MEDIUM_DIR)
+    if not card.exists():
+        raise CombouError(f"no medium policy for {env_id} at {card}: train one with "
+                          f"`combou expert medium --env {short_name(env_id)}`")
     return int(json.loads(card.read_text())["replay"]["transitions"])
 
 

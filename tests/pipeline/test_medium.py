@@ -131,3 +131,25 @@ def test_medium_replay_smaller_than_asked_fails_when_planned(tmp_path):
     ok = load_config("smoke", overrides=("data.unlabeled_source=medium-replay", f"data.n_unlabeled={size}"))
     calls = plan_run(ok, "hopper", VARIANTS["v3"], 0, ArtifactStore(tmp_path))
     assert dict(calls["split"].inputs)["unlabeled"].config["n"] == size
+
+
+def test_data_generate_medium_replay_is_the_pipelines_artifact(tmp_path, monkeypatch, capsys):
+    """`combou data generate --kind medium-replay` (no --n: the whole buffer) stores the dataset the
+    pipeline's `data.unlabeled_source=medium-replay` reads: one artifact, one id."""
+    import argparse
+
+    from pipeline.datacli import register
+
+    monkeypatch.setenv("COMBOU_HOME", str(tmp_path / "home"))
+    p = argparse.ArgumentParser(prog="combou")
+    register(p.add_subparsers())
+    args = p.parse_args(["data", "generate", "--env", "hopper", "--kind", "medium-replay"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    size = json.loads((MEDIUM_DIR / "hopper.json").read_text())["replay"]["transitions"]
+    assert out[0].startswith(f"stored {size} transitions")
+    cfg = load_config("smoke", overrides=("data.unlabeled_source=medium-replay", "data.n_unlabeled=5000"))
+    store = ArtifactStore(tmp_path / "home")
+    calls = plan_run(cfg, "hopper", VARIANTS["v3"], 0, store)
+    assert dict(calls["split"].inputs)["unlabeled"].key == out[-1]
+    assert store.get("dataset", out[-1]) is not None
