@@ -226,6 +226,7 @@ def train_medium(
                 "torch": torch.__version__,
             }
             out_dir.mkdir(parents=True, exist_ok=True)
+            # the card is written last: the replay record and the policy it describes are in place first
             card["replay"] = record_buffer(run, out_dir / f"{name}-replay.npz")
             save_expert(run.agent.actor, card, out_dir, name)
             log(f"saved medium policy: return {full['eval/return']:.1f} at step {int(rec['step'])} -> {out_dir / name}.pt")

@@ -196,6 +196,9 @@ def generate_medium_replay(env: str) -> Dataset:
                         f"`combou expert medium --env {short_name(env_id)}`")
     card = json.loads(card_path.read_text())
     arrays = replay_buffer(path, env_id)
+    if len(arrays["actions"]) != card.get("replay", {}).get("transitions"):  # both are written by one run
+        raise DataError(f"{path.name} holds {len(arrays['actions'])} transitions, its medium card says "
+                        f"{card.get('replay', {}).get('transitions')}: rerun `combou expert medium --env {short_name(env_id)}`")
     info = {"kind": "medium-replay", "file": str(path), "sha256": file_digest(path), "policy_sha256": file_digest(pt),
             **{k: card.get(k) for k in ("env_steps", "seed", "eval_return", "sampled_return", "command")}}
     prov = {"generator": "medium-replay", "env_id": env_id, "n": len(arrays["actions"]), **_versions()}

@@ -153,3 +153,16 @@ def test_data_generate_medium_replay_is_the_pipelines_artifact(tmp_path, monkeyp
     calls = plan_run(cfg, "hopper", VARIANTS["v3"], 0, store)
     assert dict(calls["split"].inputs)["unlabeled"].key == out[-1]
     assert store.get("dataset", out[-1]) is not None
+
+
+def test_a_replay_record_that_is_not_its_cards_is_refused(tmp_path, monkeypatch):
+    import pipeline.expert as expert_mod
+
+    run = OnlineRun("Hopper-v5", FAST.replace(total_steps=200, eval_every=10_000, eval_episodes=1), seed=0)
+    for _ in run.run():
+        pass
+    info = record_buffer(run, tmp_path / "hopper-replay.npz")
+    save_expert(run.agent.actor, {"env_id": "Hopper-v5", "replay": {**info, "transitions": 150}}, tmp_path, "hopper")
+    monkeypatch.setattr(expert_mod, "MEDIUM_DIR", tmp_path)
+    with pytest.raises(DataError, match="hopper-replay.npz holds 200 transitions, its medium card says 150"):
+        generate_medium_replay("hopper")
