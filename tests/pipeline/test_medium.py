@@ -135,3 +135,38 @@ def test_medium_replay_smaller_than_asked_fails_when_planned(tmp_path):
     ok = load_config("smoke", overrides=("data.unlabeled_source=medium-replay", f"data.n_unlabeled={size}"))
     calls = plan_run(ok, "hopper", VARIANTS["v3"], 0, ArtifactStore(tmp_path))
     assert dict(calls["split"].inputs)["unlabeled"].config["n"] == size
+
+
+def test_data_generate_medium_replay_is_the_pipelines_artifact(tmp_path, monkeypatch, capsys):
+    """`combou data generate --kind medium-replay` (no --n: the whole buffer) stores the dataset the
+    pipeline's `data.unlabeled_source=medium-replay` reads: one artifact, one id."""
+    import argparse
+
+    from pipeline.datacli import register
+
+    monkeypatch.setenv("COMBOU_HOME", str(tmp_path / "home"))
+    p = argparse.ArgumentParser(prog="combou")
+    register(p.add_subparsers())
+    args = p.parse_args(["data", "generate", "--env", "hopper", "--kind", "medium-replay"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    size = json.loads((MEDIUM_DIR / "hopper.json").read_text())["replay"]["transitions"]
+    assert out[0].startswith(f"stored {size} transitions")
+    cfg = load_config("smoke", overrides=("data.unlabeled_source=medium-replay", "data.n_unlabeled=5000"))
+    store = ArtifactStore(tmp_path / "home")
+    calls = plan_run(cfg, "hopper", VARIANTS["v3"], 0, store)
+    assert dict(calls["split"].inputs)["unlabeled"].key == out[-1]
+    assert store.get("dataset", out[-1]) is not None
+
+
+def test_a_replay_record_that_is_not_its_cards_is_refused(tmp_path, monkeypatch):
+    import pipeline.expert as expert_mod
+
+    run = OnlineRun("Hopper-v5", FAST.replace(total_steps=200, eval_every=10_000, eval_episodes=1), seed=0)
+    for _ in run.run():
+        pass
+    info = record_buffer(run, tmp_path / "hopper-replay.npz")
+    save_expert(run.agent.actor, {"env_id": "Hopper-v5", "replay": {**info, "transitions": 150}}, tmp_path, "hopper")
+    monkeypatch.setattr(expert_mod, "MEDIUM_DIR", tmp_path)
+    with pytest.raises(DataError, match="hopper-replay.npz holds 200 transitions, its medium card says 150"):
+        generate_medium_replay("hopper")
