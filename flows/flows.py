@@ -137,10 +137,10 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
         _require_gl()
     chosen = choose_parallelism(grid_width(plans), runner, cfg.run.device, usable_cores(), workers,
                                 cfg.run.threads, address)
+    task_runner = make_task_runner(runner, chosen[0], address, chosen[1], device=cfg.run.device)  # validates
     if (workers, cfg.run.threads) != chosen:
         log.info("%d worker(s) x %d thread(s) (flows/parallelism.py; --workers and run.threads set them)", *chosen)
     workers, threads = chosen
-    task_runner = make_task_runner(runner, workers, address, threads, device=cfg.run.device)
     f = grid_flow.with_options(task_runner=task_runner, flow_run_name=f"{name}")
     runs = [list(k) for k in plans]
     with _flow_api(lambda: Tracker(name)):  # MLflow's import and store setup while the API boots
