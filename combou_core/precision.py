@@ -29,10 +29,18 @@ from .errors import CombouError
 MATMUL_PRECISIONS = ("highest", "bf16", "auto")
 RESOLVED = ("highest", "bf16")
 
-# The parts (trainers) whose learning with bf16 products matched fp32's, and where that was shown.
-# `auto` gives bf16 to these only. A part not here runs fp32 under `auto`; under an explicit `bf16` it
+# The parts (trainers) whose learning with bf16 products matched fp32's, and the evidence. `auto` gives
+# bf16 to these only, and their artifact keys leave the precision out (the same experiment, faster).
+# A part not here (online SAC: no parity run yet) runs fp32 under `auto`; under an explicit `bf16` it
 # runs bf16 and its artifacts get the precision in their key (pipeline/stages.py).
-BF16_PARITY: dict[str, str] = {}
+BF16_PARITY: dict[str, str] = {
+    "train_dynamics": "cpu profile, hopper, seeds 0-2: elite holdout MSE 0.0427±0.0024 (bf16) against "
+                      "0.0424±0.0020 (fp32), per seed within 2% (bench/RESULTS.md, 'Learning parity')",
+    "train_reward": "same runs: elite holdout MSE 2.25e-4±0.41e-4 against 2.37e-4±0.41e-4",
+    "train_combo": "same runs, b1: final normalized score 2.40±0.64 against 2.53±0.68 (fp32 seeds 2.11-3.32), "
+                   "best 18.7 against 25.6±14; InvertedPendulum reaches 1000 at epoch 5 in both "
+                   "(tests/combou_core/test_learning.py). q/data ends 1.1% lower in bf16 (178.2 against 180.1)",
+}
 
 _TORCH_VALUE = {"highest": "ieee", "bf16": "bf16"}  # our names -> torch's fp32_precision values
 

@@ -50,6 +50,26 @@ def test_smoke_grid_runs_end_to_end_with_mlflow_structure(first_grid):
         assert [a.path for a in tr.client.list_artifacts(c.info.run_id, "models")]
 
 
+def test_every_manifest_and_run_records_the_matmul_precision(first_grid, smoke_cfg, home):
+    from pipeline.stages import TRAINING_STAGES, stage_precision
+    from pipeline.store import ArtifactStore
+
+    out, _ = first_grid
+    store = ArtifactStore(home)
+    for st in out.stages:
+        recorded = store.get(st["stage"], st["key"]).manifest["matmul_precision"]
+        assert recorded == stage_precision(st["stage"], smoke_cfg.run.matmul_precision, "cpu"), st["stage"]
+        assert recorded == "highest" or st["stage"] in TRAINING_STAGES
+    tr, runs = _runs("t-grid")
+    for r in runs:
+        assert "train_combo=" in r.data.tags["combou.matmul_precision"]  # resolved at the launch
+        assert r.data.params["run.matmul_precision"] == "auto"  # the setting
+        if r.data.tags.get("combou.role") == "run":  # and what each training stage ran with
+            for stage in TRAINING_STAGES:
+                art = store.get(stage, r.data.tags[f"artifact.{stage}"])
+                assert r.data.tags[f"matmul_precision.{stage}"] == art.manifest["matmul_precision"]
+
+
 def test_rerun_computes_nothing_and_shares_the_dynamics_model(first_grid, smoke_cfg, caplog):
     out, first_seconds = first_grid
     computed = [s for s in out.stages if s["how"] == "computed"]
