@@ -1,20 +1,31 @@
 """Milliseconds per COMBO gradient step (ComboTrainer.train_step: critics with the conservative term,
 actor, entropy, target update) on synthetic Hopper-shaped data, against this CPU's FLOP floor.
 
-For every config and thread count (each thread count in its own subprocess):
+For every config and thread count (each thread count in its own subprocess), at each matmul precision
+(`--precisions`; default fp32, and bf16 on a CPU with AMX: combou_core/precision.py), the precisions
+alternating round by round in one process:
   * ms per step (median of rounds) and steps/s;
   * the step's FLOPs counted analytically from the layer sizes, and checked with
     torch.utils.flop_counter.FlopCounterMode over one real step;
   * the floor: the time torch.mm / torch.bmm take for exactly the GEMMs of the step (every shape,
     forward and backward layouts), measured in the same process between the timing rounds;
-    matmul_gflops = flops / floor; floor_ratio = step time / floor (paired per round, median).
+    matmul_gflops = flops / floor; floor_ratio = step time / floor (paired per round, median). Each
+    precision's floor is timed under that precision.
 
 Configs: paper (ComboConfig() defaults but push_down_states="variant", variant b1: push-down on the
-128 model rows), paper_v3 (v3:
-192 push-down rows, model + U), d3rlpy (d3rlpy 1.1.1's COMBO defaults: 256x256 nets, b1, 10 samples).
+128 model rows), paper_v3 (v3: 192 push-down rows, model + U), d3rlpy (d3rlpy 1.1.1's COMBO defaults:
+256x256 nets, b1, 10 samples), cpu (the cpu and study profiles' step: 128x128, 4 samples, push-down at
+the whole batch; not in the default set).
+
+`--clock cpu` times with this process's CPU time instead of the wall clock: on a shared machine a
+1-thread step's CPU time leaves out the time other processes held the core.
+
+The last JSON line holds, beside the first precision's figures under the old keys, "cpu": {"model",
+"amx"} and "by_precision": {precision: {"ms_per_step", "floor_ratio", "floor_ms", "matmul_gflops"}}
+for the first config (paper) at the first thread count.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/combo_step.py                  # all configs, 1 and 2 threads
-    .venv/bin/python bench/combo_step.py --threads 1 --configs paper --rounds 5
+    .venv/bin/python bench/combo_step.py --threads 1 --configs paper --rounds 5 [--clock cpu] [--precisions highest bf16]
     .venv/bin/python bench/combo_step.py --ab                              # before/after (legacy step) A/B
     (with bench/.venv-d3rlpy present, the d3rlpy config is also raced against d3rlpy 1.1.1, alternating)
     .venv/bin/python bench/combo_step.py --worker --threads 1 --configs d3rlpy --steps 20 --rounds 1 --no-flops
