@@ -4,8 +4,8 @@ Settings (`run.matmul_precision`, `combou expert train --matmul-precision`):
     highest  every GEMM in fp32 (torch's default).
     bf16     every float32 GEMM on the CPU (nn.Linear's addmm, mm, bmm, baddbmm, their `out=` and
              in-place forms: the hand-written critic's too) rounds its inputs to bf16 and accumulates in
-             fp32 on oneDNN's AMX tiles; only where the CPU has AMX (elsewhere oneDNN has no fast bf16
-             path, so it stays fp32). Tensors, parameters, Adam's state, the Polyak update,
+             fp32 on oneDNN's AMX tiles; only where the CPU has AMX (the case measured here; a CPU
+             without AMX stays fp32, AVX512-BF16 ones included). Tensors, parameters, Adam's state, the Polyak update,
              log-densities, logsumexp and losses stay float32: only the products' inputs are rounded.
     auto     bf16 for the parts whose learning parity with fp32 was measured (BF16_PARITY), on a CPU
              with AMX; fp32 everywhere else.
@@ -14,7 +14,8 @@ The switch is `torch.backends.mkldnn.matmul.fp32_precision` (torch >= 2.9), the 
 it does not touch CUDA's TF32 flags, as `torch.set_float32_matmul_precision("medium")` would (which
 sets the same oneDNN flag and CUDA's). Measured on an Intel Xeon (Sapphire Rapids, AMX), torch
 2.13.0, 1 thread: every GEMM form of the step takes bf16 (relative error of a 1024x256x256 product
-2.35e-3 against 2.9e-7 in fp32) and runs 2-4x faster (bench/RESULTS.md, "Matmul precision").
+2.4e-3 against 2.9e-7 in fp32) and runs 2.9-5.6x faster (bench/matmul_precision.py; bench/RESULTS.md,
+set S6).
 """
 
 from __future__ import annotations

@@ -2,7 +2,8 @@
 
     local    ThreadPoolTaskRunner(max_workers=workers): stages in threads of the flow's process.
              workers=1 (the default) runs one stage at a time. With workers > 1 the stages share
-             torch's global RNG, so concurrent stages are not bit-reproducible; use process/dask.
+             torch's global RNG and its matmul precision flag, so concurrent stages are not
+             bit-reproducible; use process/dask.
     process  ProcessPoolTaskRunner(max_workers=workers): spawned worker processes on this machine,
              which exit when the launching process is gone (`flows.lifecycle.worker_init`).
     dask     prefect_dask.DaskTaskRunner: a temporary LocalCluster of `workers` single-threaded worker
