@@ -5,8 +5,9 @@ Settings (`run.matmul_precision`, `combou expert train --matmul-precision`):
     bf16     every float32 GEMM on the CPU (nn.Linear's addmm, mm, bmm, baddbmm, their `out=` and
              in-place forms: the hand-written critic's too) rounds its inputs to bf16 and accumulates in
              fp32 on oneDNN's AMX tiles; only where the CPU has AMX (the case measured here; a CPU
-             without AMX stays fp32, AVX512-BF16 ones included). Tensors, parameters, Adam's state, the Polyak update,
-             log-densities, logsumexp and losses stay float32: only the products' inputs are rounded.
+             without AMX stays fp32, AVX512-BF16 ones included). Tensors, parameters, Adam's state,
+             the Polyak update, log-densities, logsumexp and losses stay float32: only the products'
+             inputs are rounded.
     auto     bf16 for the parts whose learning parity with fp32 was measured (BF16_PARITY), on a CPU
              with AMX; fp32 everywhere else.
 
