@@ -4,9 +4,10 @@ Settings (`run.matmul_precision`, `combou expert train --matmul-precision`):
     highest  every GEMM in fp32 (torch's default).
     bf16     every float32 GEMM on the CPU (nn.Linear's addmm, mm, bmm, baddbmm, their `out=` and
              in-place forms: the hand-written critic's too) rounds its inputs to bf16 and accumulates in
-             fp32 on oneDNN's AMX tiles; only where the CPU has AMX (elsewhere oneDNN has no fast bf16
-             path, so it stays fp32). Tensors, parameters, Adam's state, the Polyak update,
-             log-densities, logsumexp and losses stay float32: only the products' inputs are rounded.
+             fp32 on oneDNN's AMX tiles; only where the CPU has AMX (the case measured here; a CPU
+             without AMX stays fp32, AVX512-BF16 ones included). Tensors, parameters, Adam's state,
+             the Polyak update, log-densities, logsumexp and losses stay float32: only the products'
+             inputs are rounded.
     auto     bf16 for the parts whose learning parity with fp32 was measured (BF16_PARITY), on a CPU
              with AMX; fp32 everywhere else.
 
@@ -14,7 +15,8 @@ The switch is `torch.backends.mkldnn.matmul.fp32_precision` (torch >= 2.9), the 
 it does not touch CUDA's TF32 flags, as `torch.set_float32_matmul_precision("medium")` would (which
 sets the same oneDNN flag and CUDA's). Measured on an Intel Xeon (Sapphire Rapids, AMX), torch
 2.13.0, 1 thread: every GEMM form of the step takes bf16 (relative error of a 1024x256x256 product
-2.35e-3 against 2.9e-7 in fp32) and runs 2-4x faster (bench/RESULTS.md, "Matmul precision").
+2.4e-3 against 2.9e-7 in fp32) and runs 2.9-5.6x faster (bench/matmul_precision.py; bench/RESULTS.md,
+set S6).
 """
 
 from __future__ import annotations
@@ -29,10 +31,19 @@ from .errors import CombouError
 MATMUL_PRECISIONS = ("highest", "bf16", "auto")
 RESOLVED = ("highest", "bf16")
 
-# The parts (trainers) whose learning with bf16 products matched fp32's, and where that was shown.
-# `auto` gives bf16 to these only. A part not here runs fp32 under `auto`; under an explicit `bf16` it
-# runs bf16 and its artifacts get the precision in their key (pipeline/stages.py).
-BF16_PARITY: dict[str, str] = {}
+# The parts (trainers) whose learning with bf16 products matched fp32's, and the evidence. `auto` gives
+# bf16 to these only, and their artifact keys leave the precision out (the same experiment, faster).
+# A part not here runs fp32 under `auto`; under an explicit `bf16` it runs bf16 and its artifacts get
+# the precision in their key (pipeline/stages.py). Not here:
+#   train_combo  the cpu-profile parity runs (hopper b1, 3 seeds: final 2.40±0.64 bf16, 2.53±0.68 fp32)
+#                never learned in either precision, so they cannot show parity; the study-profile runs
+#                are the test (results/README.md, "bf16 parity").
+#   online SAC   (expert training) no parity run.
+BF16_PARITY: dict[str, str] = {
+    "train_dynamics": "cpu profile, hopper, seeds 0-2: elite holdout MSE 0.0427±0.0024 (bf16) against "
+                      "0.0424±0.0020 (fp32), per seed within 2% (bench/RESULTS.md, 'Learning parity')",
+    "train_reward": "same runs: elite holdout MSE 2.25e-4±0.41e-4 against 2.37e-4±0.41e-4",
+}
 
 _TORCH_VALUE = {"highest": "ieee", "bf16": "bf16"}  # our names -> torch's fp32_precision values
 
