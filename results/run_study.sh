@@ -63,3 +63,13 @@ if [ "$what" = report ] || [ "$what" = all ]; then
   combou report --name study-pushdown-variant --out "$ROOT/results/pushdown-variant"
   [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
 fi
+if [ "$what" = parity ]; then
+  # Issue 18: COMBO's bf16 learning parity at the study profile. Hopper b1, seeds 0-2, with bf16
+  # products; the fp32 arm is the main grid's hopper b1 runs (same keys but train_combo's, which holds
+  # the precision; the dynamics and reward models, whose parity is shown, are the grid's own). Run it
+  # after the grid: a model the grid has not made yet would be made here in bf16 and, its key being
+  # the same, reused by the grid's fp32 runs (session 7 ran seeds 0 1 beside the grid, 2 after it).
+  combou grid --envs hopper --variants b1 --seeds 0 1 2 --profile study --name study-bf16 \
+    --set run.matmul_precision=bf16 --runner process --workers 1
+  combou report --name study-bf16 --out "$ROOT/results/bf16-parity"
+fi
