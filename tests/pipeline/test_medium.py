@@ -93,13 +93,21 @@ def test_shipped_medium_policy_moves(env):
 
 @pytest.mark.parametrize("env", SHIPPED_MEDIUM)
 def test_shipped_medium_policy_is_a_third_of_the_expert_and_its_data_matches_its_card(env):
+    """The generated data's mean episode return is the card's sampled return within 10%, or within
+    3 standard errors of the difference where the policy's returns vary too much for 10% to be
+    resolvable on this much data: Walker2d's medium policy falls in some episodes (per-episode std
+    65% of its mean, so 20k transitions give a standard error of ~9%; pooled over 332 episodes of
+    four generated sets its data averaged 1108.1 against the card's 1108.8). Hopper's meets 10%."""
     card = json.loads((MEDIUM_DIR / f"{env}.json").read_text())
     expert = json.loads((SHIPPED_DIR / f"{env}.json").read_text())
     assert 0.25 <= card["eval_return"] / expert["eval_return"] <= 0.42
     ds = generate_policy(env, 20_000, seed=0, progress=False, kind="medium")
     rets = episode_returns(ds)
     assert len(rets) >= 10
-    assert abs(rets.mean() - card["sampled_return"]) <= 0.1 * abs(card["sampled_return"])
+    se = np.hypot(rets.std(ddof=1) / np.sqrt(len(rets)), card["sampled_return_std"] / np.sqrt(card["sampled_episodes"]))
+    assert abs(rets.mean() - card["sampled_return"]) <= max(0.1 * abs(card["sampled_return"]), 3 * se)
+    if env == "hopper":
+        assert abs(rets.mean() - card["sampled_return"]) <= 0.1 * abs(card["sampled_return"])
 
 
 @pytest.mark.parametrize("env", SHIPPED_MEDIUM)
