@@ -272,10 +272,17 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
             futures[c.key] = _task_for(c, home).submit(c, settings, wait_for=[futures[i.key] for _, i in c.inputs])
             calls_by_key[c.key] = c
 
-    stages = []
-    for key, fut in futures.items():
-        fut.wait()
+    # Stages are logged as they end, and a run is finished in MLflow (FINISHED with its final metrics,
+    # or FAILED) as soon as all its stages have ended, not when the whole grid has.
+    from prefect.futures import as_completed
+
+    key_of = {fut: key for key, fut in futures.items()}
+    pending = {run: {c.key for c in plan_calls(calls)} for run, calls in plans.items()}
+    stages, finished = [], {}
+    for fut in as_completed(list(futures.values())):
+        key = key_of[fut]
         c = calls_by_key[key]
+        fut.wait()  # done: records its final state on the future
         state = fut.state
         if state.is_completed():
             res = fut.result()
@@ -285,9 +292,12 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
         else:
             stages.append({"stage": c.stage, "key": key, "label": shown(c), "how": state.name.lower(),
                            "error": _state_error(state)})
-
-    outcomes = [_finish_run(tracker, children[run], calls, futures, run, points[run[3]].suffix)
-                for run, calls in plans.items()]
+        for run, keys in list(pending.items()):
+            keys.discard(key)
+            if not keys:  # the run's last stage
+                del pending[run]
+                finished[run] = _finish_run(tracker, children[run], plans[run], futures, run, points[run[3]].suffix)
+    outcomes = [finished[run] for run in plans]
     ok = all(r.status == "FINISHED" for r in outcomes)
     tracker.log_metrics(parent, {"grid/runs": len(outcomes), "grid/failed": sum(r.status != "FINISHED" for r in outcomes),
                                  "grid/seconds": time.time() - t0})

@@ -1,0 +1,47 @@
+"""A grid finishes each MLflow child run when that run's own stages have ended, not when the whole grid
+has: in a sweep over combo.epochs, the 1-epoch point's run is FINISHED with its final score while the
+3-epoch point's COMBO stage is still held after epoch 2 (COMBOU_HOLD_AFTER_EPOCH)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_a_run_is_finished_while_the_rest_of_its_grid_still_trains(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    home = tmp_path / "home"
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "MLFLOW_"))}
+    env.update(COMBOU_HOME=str(home), OMP_NUM_THREADS="1", COMBOU_HOLD_AFTER_EPOCH="2")
+    cmd = [sys.executable, "-m", "flows.cli", "grid", "--envs", "hopper", "--variants", "b1", "--seeds", "0",
+           "--name", "early", "--quiet", "--workers", "2", "--sweep", "combo.epochs=1,3"]
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    try:
+        scratch = home / "scratch" / "train_combo"
+        deadline = time.time() + 600
+        while time.time() < deadline and proc.poll() is None and not list(scratch.glob("*/held")):
+            time.sleep(0.1)
+        assert proc.poll() is None and list(scratch.glob("*/held")), proc.communicate()[0].decode()[-3000:]
+        client = MlflowClient(f"sqlite:///{home / 'mlflow.db'}")
+        exp = client.get_experiment_by_name("early")
+        by_epochs, finish_deadline = {}, time.time() + 180  # the 1-epoch run's last stages take seconds
+        while time.time() < finish_deadline and proc.poll() is None:
+            runs = client.search_runs([exp.experiment_id], "tags.`combou.role` = 'run'")
+            by_epochs = {r.data.tags["sweep.combo.epochs"]: r for r in runs}
+            if by_epochs.get("1") is not None and by_epochs["1"].info.status == "FINISHED":
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()[0].decode()[-3000:]
+        short, held = by_epochs["1"], by_epochs["3"]
+        assert short.info.status == "FINISHED" and "final/normalized_score" in short.data.metrics
+        assert held.info.status == "RUNNING" and "final/normalized_score" not in held.data.metrics
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(60)
