@@ -39,15 +39,12 @@ if [ "$what" = pushdown ] || [ "$what" = all ]; then
   done
 fi
 if [ "$what" = grid ] || [ "$what" = all ]; then
-  # The 30-run grid (hopper's b1/v3 seeds 0-1 are cache hits from the comparison), one launch per
-  # (seed, env): a grid marks its MLflow runs FINISHED when it ends, so `report` sees each slice as it
-  # lands. Together they are `combou grid --envs hopper walker2d --variants all --seeds 0 1 2`.
-  for seed in 0 1 2; do
-    for env in hopper walker2d; do
-      combou grid --envs $env --variants all --seeds $seed --profile study --name study \
-        --runner process --workers "$WORKERS"
-    done
-  done
+  # The 30-run grid (hopper's b1/v3 seeds 0-1 are cache hits from the comparison) in one launch, so both
+  # workers stay busy to the end; each MLflow run is FINISHED as it lands, so `report` shows the runs
+  # done so far. (Sessions 5-6 ran it as one launch per (seed, env), from when a grid marked its runs
+  # FINISHED only at its end; the cache and checkpoints are the same either way.)
+  combou grid --envs hopper walker2d --variants all --seeds 0 1 2 --profile study --name study \
+    --runner process --workers "$WORKERS"
 fi
 if [ "$what" = crosscheck ] || [ "$what" = all ]; then
   # BC on L (3 seeds) and d3rlpy 1.1.1's COMBO (b1, UDS; 2 seeds), same splits, same 100k steps.
