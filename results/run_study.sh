@@ -3,7 +3,8 @@
 # (finished stages are cache hits, an interrupted COMBO stage resumes from its checkpoint), so a
 # killed machine continues with `bash results/run_study.sh` again.
 #
-#   STUDY=~/combou-study bash results/run_study.sh [pushdown|grid|crosscheck|report|all]   (default all)
+#   STUDY=~/combou-study bash results/run_study.sh [pushdown|grid|parity|crosscheck|baselines|sweeps|report|all]
+#   (default all: every step, in that order)
 #
 # It runs from a snapshot of this checkout's HEAD ($STUDY/code, remade when HEAD moves; artifact keys
 # hash configs, not code, so a new snapshot reuses every cached stage) so that editing the checkout
@@ -46,21 +47,7 @@ if [ "$what" = grid ] || [ "$what" = all ]; then
   combou grid --envs hopper walker2d --variants all --seeds 0 1 2 --profile study --name study \
     --runner process --workers "$WORKERS"
 fi
-if [ "$what" = crosscheck ] || [ "$what" = all ]; then
-  # BC on L (3 seeds) and d3rlpy 1.1.1's COMBO (b1, UDS; 2 seeds), same splits, same 100k steps.
-  # crosscheck.py appends rows: a rerun of this step adds rows (results/README.md names the ones used).
-  bash "$ROOT/bench/setup_d3rlpy.sh"
-  nice -n 10 "$PY" bench/crosscheck.py bc --env hopper walker2d --seeds 0 1 2 --steps 100000 --make-split \
-    --out "$STUDY/crosscheck.csv"
-  nice -n 10 "$PY" bench/crosscheck.py d3rlpy --env hopper walker2d --seeds 0 1 --steps 100000 \
-    --out "$STUDY/crosscheck.csv"
-fi
-if [ "$what" = report ] || [ "$what" = all ]; then
-  combou report --name study --out "$ROOT/results/study"
-  combou report --name study-pushdown-variant --out "$ROOT/results/pushdown-variant"
-  [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
-fi
-if [ "$what" = parity ]; then
+if [ "$what" = parity ] || [ "$what" = all ]; then
   # Issue 18: COMBO's bf16 learning parity at the study profile. Hopper b1, seeds 0-2, with bf16
   # products; the fp32 arm is the main grid's hopper b1 runs (same keys but train_combo's, which holds
   # the precision; the dynamics and reward models, whose parity is shown, are the grid's own). Run it
@@ -68,5 +55,44 @@ if [ "$what" = parity ]; then
   # the same, reused by the grid's fp32 runs (session 7 ran seeds 0 1 beside the grid, 2 after it).
   combou grid --envs hopper --variants b1 --seeds 0 1 2 --profile study --name study-bf16 \
     --set run.matmul_precision=bf16 --runner process --workers 1
-  combou report --name study-bf16 --out "$ROOT/results/bf16-parity"
+fi
+if [ "$what" = crosscheck ] || [ "$what" = all ]; then
+  # BC on L (3 seeds) and d3rlpy 1.1.1's COMBO (b1, UDS; 2 seeds), same splits, same 100k steps.
+  # crosscheck.py appends rows; a (method, env, variant, seed) that already has its row is skipped.
+  have() { grep -q "^$1,$2,$3,$4," "$STUDY/crosscheck.csv" 2>/dev/null; }
+  bash "$ROOT/bench/setup_d3rlpy.sh"
+  for env in hopper walker2d; do
+    for seed in 0 1 2; do
+      have bc_mse $env L $seed || nice -n 10 "$PY" bench/crosscheck.py bc --env $env --seeds $seed --steps 100000 \
+        --make-split --out "$STUDY/crosscheck.csv"
+    done
+    for seed in 0 1; do
+      for v in b1 uds; do
+        have d3rlpy_combo $env $v $seed || nice -n 10 "$PY" bench/crosscheck.py d3rlpy --env $env --seeds $seed \
+          --variants $v --steps 100000 --out "$STUDY/crosscheck.csv"
+      done
+    done
+  done
+fi
+if [ "$what" = baselines ] || [ "$what" = all ]; then
+  # Issue 15: CQL+UDS, CDS+UDS and BC in the grid's experiment, so the report's table has their rows.
+  combou grid --envs hopper walker2d --variants cql_uds cds_uds bc --seeds 0 1 2 --profile study --name study \
+    --runner process --workers "$WORKERS"
+fi
+if [ "$what" = sweeps ] || [ "$what" = all ]; then
+  # Issue 17: the label budget (n_labeled 10k is the main grid's point) and U's quality (all three U
+  # sets at the size of Hopper's medium-replay buffer, 62,000 transitions, so only their quality differs).
+  combou grid --envs hopper --variants b1 v3 --seeds 0 1 --profile study --name label-budget \
+    --sweep data.n_labeled=1000,10000,100000 --runner process --workers "$WORKERS"
+  combou grid --envs hopper --variants b1 v3 --seeds 0 1 --profile study --name u-quality \
+    --set data.n_unlabeled=62000 --sweep data.unlabeled_source=random,medium,medium-replay \
+    --runner process --workers "$WORKERS"
+fi
+if [ "$what" = report ] || [ "$what" = all ]; then
+  combou report --name study --out "$ROOT/results/study"
+  combou report --name study-pushdown-variant --out "$ROOT/results/pushdown-variant"
+  combou report --name study-bf16 --out "$ROOT/results/bf16-parity" || true  # once the parity step ran
+  combou report --name label-budget --out "$ROOT/results/label-budget" || true  # once the sweeps ran
+  combou report --name u-quality --out "$ROOT/results/u-quality" || true
+  [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
 fi
