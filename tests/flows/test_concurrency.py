@@ -1,16 +1,14 @@
 """Two `combou grid` processes started together on one COMBOU_HOME both finish, and each artifact is
 computed once (the store's per-key file lock; Prefect's SERIALIZABLE isolation on top)."""
 
-import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
 
-def test_two_concurrent_grids_compute_each_artifact_once(tmp_path):
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "MLFLOW_"))}
-    env.update(COMBOU_HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1")
+def test_two_concurrent_grids_compute_each_artifact_once(tmp_path, launch_env):
+    env = launch_env(tmp_path / "home")
     cmd = [sys.executable, "-m", "flows.cli", "grid", "--envs", "hopper", "--variants", "b1", "v1", "--seeds", "0",
            "--name", "conc", "--quiet", "--set", "combo.epochs=2"]
     root = Path(__file__).resolve().parents[2]

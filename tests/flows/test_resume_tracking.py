@@ -6,16 +6,14 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_killed_grid_resumes_without_duplicate_metrics(tmp_path):
+def test_killed_grid_resumes_without_duplicate_metrics(tmp_path, launch_env, held_launch):
     home = tmp_path / "home"
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "MLFLOW_"))}
-    env.update(COMBOU_HOME=str(home), OMP_NUM_THREADS="1", COMBOU_MLFLOW_BATCH_EPOCHS="1")
+    env = launch_env(home, COMBOU_MLFLOW_BATCH_EPOCHS="1")
     cmd = [sys.executable, "-m", "flows.cli", "run", "--env", "hopper", "--variant", "b1", "--seed", "0",
            "--name", "resume", "--quiet", "--set", "combo.epochs=8", "--set", "combo.steps_per_epoch=60"]
     # Its own session: the kill takes the whole process group, the embedded Prefect server included.
@@ -23,13 +21,7 @@ def test_killed_grid_resumes_without_duplicate_metrics(tmp_path):
     # mid-stage however fast the CPU is.
     proc = subprocess.Popen(cmd, env={**env, "COMBOU_HOLD_AFTER_EPOCH": "4"}, cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, start_new_session=True)
-    scratch = home / "scratch" / "train_combo"
-    deadline = time.time() + 600
-    held = []
-    while time.time() < deadline and proc.poll() is None and not held:
-        held = list(scratch.glob("*/held")) if scratch.exists() else []
-        time.sleep(0.1)
-    assert held and proc.poll() is None, proc.communicate()[0].decode()[-3000:]
+    held = held_launch(proc, home)
     assert (held[0].parent / "checkpoint.pt").exists()
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(30)

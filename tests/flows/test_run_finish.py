@@ -12,22 +12,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_a_run_is_finished_while_the_rest_of_its_grid_still_trains(tmp_path):
+def test_a_run_is_finished_while_the_rest_of_its_grid_still_trains(tmp_path, launch_env, held_launch):
     from mlflow.tracking import MlflowClient
 
     home = tmp_path / "home"
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "MLFLOW_"))}
-    env.update(COMBOU_HOME=str(home), OMP_NUM_THREADS="1", COMBOU_HOLD_AFTER_EPOCH="2")
+    env = launch_env(home, COMBOU_HOLD_AFTER_EPOCH="2")
     cmd = [sys.executable, "-m", "flows.cli", "grid", "--envs", "hopper", "--variants", "b1", "--seeds", "0",
            "--name", "early", "--quiet", "--workers", "2", "--sweep", "combo.epochs=1,3"]
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)
     try:
-        scratch = home / "scratch" / "train_combo"
-        deadline = time.time() + 600
-        while time.time() < deadline and proc.poll() is None and not list(scratch.glob("*/held")):
-            time.sleep(0.1)
-        assert proc.poll() is None and list(scratch.glob("*/held")), proc.communicate()[0].decode()[-3000:]
+        held_launch(proc, home)
         client = MlflowClient(f"sqlite:///{home / 'mlflow.db'}")
         exp = client.get_experiment_by_name("early")
         by_epochs, finish_deadline = {}, time.time() + 180  # the 1-epoch run's last stages take seconds

@@ -5,7 +5,6 @@ launches taking the same child run at once share one run (`Tracker.child` under 
 from __future__ import annotations
 
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -18,12 +17,6 @@ from flows import tracking
 from flows.tracking import OWNERS_TAG, Tracker, mark_stale_runs
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def child_env(home: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("PREFECT_", "MLFLOW_"))}
-    env.update(COMBOU_HOME=str(home), OMP_NUM_THREADS="1")
-    return env
 
 
 @pytest.fixture
@@ -105,9 +98,9 @@ print(json.dumps([t.child(parent, f"run-{i}", f"ident-{i}", {}, {}) for i in ran
 """
 
 
-def test_two_launches_taking_the_same_child_runs_at_once_share_one_run_each(home, tmp_path):
+def test_two_launches_taking_the_same_child_runs_at_once_share_one_run_each(home, tmp_path, launch_env):
     go = tmp_path / "go"
-    procs = [subprocess.Popen([sys.executable, "-c", TAKER, name, str(go)], env=child_env(home), cwd=ROOT,
+    procs = [subprocess.Popen([sys.executable, "-c", TAKER, name, str(go)], env=launch_env(home), cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for name in ("a", "b")]
     try:
         ready = all(_wait_for(Path(f"{go}.{n}"), p) for n, p in zip("ab", procs))
