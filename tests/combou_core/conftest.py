@@ -13,7 +13,8 @@ from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
 from combou_core.envs import termination_fn
 
 from core_testlib import (PD_GAINS, PENDULUM, SMALL_ENSEMBLE, collect_pd_episodes,  # noqa: F401
-                          collect_random_transitions, tiny_combo_config, without_timings)
+                          collect_random_transitions, tiny_combo_config, train_pendulum_models,
+                          without_timings)
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -34,15 +35,7 @@ def pendulum_data():
 @pytest.fixture(scope="session")
 def pendulum_models(pendulum_data):
     """Dynamics (Δs) and reward ensembles trained on the expert data, as in the measured recipe."""
-    L = pendulum_data["buffer"]
-    x = torch.cat([L.obs, L.act], 1)
-    dyn = ProbabilisticEnsemble(5, 4, SMALL_ENSEMBLE)
-    for _ in train_ensemble(dyn, x, L.next_obs - L.obs):
-        pass
-    rew = ProbabilisticEnsemble(5, 1, SMALL_ENSEMBLE)
-    for _ in train_ensemble(rew, x, L.rew[:, None], name="reward"):
-        pass
-    return dyn, rew
+    return train_pendulum_models(pendulum_data["buffer"])
 
 
 @pytest.fixture(scope="session")

@@ -18,6 +18,22 @@ PD_GAINS = np.array([1.0, 10.0, 1.0, 1.0])
 SMALL_ENSEMBLE = EnsembleConfig(hidden=(64, 64), weight_decay=(2.5e-5, 5e-5, 1e-4), max_epochs=20, epoch_size=None)
 
 
+def train_pendulum_models(L):
+    """Dynamics (Δs) and reward ensembles of the measured recipe, trained on buffer `L`."""
+    import torch
+
+    from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
+
+    x = torch.cat([L.obs, L.act], 1)
+    dyn = ProbabilisticEnsemble(5, 4, SMALL_ENSEMBLE)
+    for _ in train_ensemble(dyn, x, L.next_obs - L.obs):
+        pass
+    rew = ProbabilisticEnsemble(5, 1, SMALL_ENSEMBLE)
+    for _ in train_ensemble(rew, x, L.rew[:, None], name="reward"):
+        pass
+    return dyn, rew
+
+
 def collect_pd_episodes(episodes: int = 5, noise: float = 0.3, seed: int = 0):
     """The PD controller a = clip(K·obs + N(0, noise), -3, 3) on InvertedPendulum-v5 (return 1000)."""
     env = gym.make(PENDULUM)

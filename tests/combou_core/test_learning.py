@@ -23,27 +23,19 @@ from combou_core import precision
 from combou_core.bc import BCTrainer
 from combou_core.combo import ComboData, ComboTrainer
 from combou_core.config import BCConfig, ComboConfig, RolloutConfig
-from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
 from combou_core.envs import termination_fn
 from combou_core.variants import VARIANTS
 
-from core_testlib import PENDULUM, SMALL_ENSEMBLE
+from core_testlib import PENDULUM, train_pendulum_models
 
 EPOCH_BUDGET = 20
 
 
-def _models_in(prec: str, L) -> tuple[ProbabilisticEnsemble, ProbabilisticEnsemble]:
+def _models_in(prec: str, L) -> tuple:
     """The conftest's dynamics and reward ensembles, trained at `prec`."""
-    x = torch.cat([L.obs, L.act], 1)
     with precision.matmul_precision(prec):
         torch.manual_seed(0)
-        dyn = ProbabilisticEnsemble(5, 4, SMALL_ENSEMBLE)
-        for _ in train_ensemble(dyn, x, L.next_obs - L.obs):
-            pass
-        rew = ProbabilisticEnsemble(5, 1, SMALL_ENSEMBLE)
-        for _ in train_ensemble(rew, x, L.rew[:, None], name="reward"):
-            pass
-    return dyn, rew
+        return train_pendulum_models(L)
 
 
 @pytest.mark.parametrize("prec", ["highest", pytest.param("bf16", marks=pytest.mark.skipif(
@@ -56,13 +48,7 @@ def test_combo_b1_reaches_90_percent_of_expert_on_inverted_pendulum(prec, pendul
     expert_return = sum(pendulum_data["returns"]) / len(pendulum_data["returns"])
     assert expert_return == 1000.0
     assert pendulum_data["buffer"].size == 5000
-    base = ComboConfig()
-    cfg = ComboConfig(
-        sac=base.sac.replace(actor_hidden=(64, 64), critic_hidden=(64, 64), actor_lr=1e-3, critic_lr=1e-3,
-                             init_alpha=0.1, alpha_lr=1e-3),
-        rollout=RolloutConfig(start_states=1000, horizon=5, every=250, retain=5),
-        epochs=EPOCH_BUDGET, steps_per_epoch=250, eval_episodes=5, cql_weight=5.0, actor_lr_cosine=False)
-    trainer = ComboTrainer(pendulum_combo_data, cfg, VARIANTS["b1"], PENDULUM, seed=0)
+    trainer = ComboTrainer(pendulum_combo_data, recipe(), VARIANTS["b1"], PENDULUM, seed=0)
     t0 = time.time()
     returns = []
     with precision.matmul_precision(prec):
@@ -80,7 +66,7 @@ def test_combo_b1_reaches_90_percent_of_expert_on_inverted_pendulum(prec, pendul
 
 # --- the baselines, on the same data and recipe ------------------------------------------------------
 def recipe(**changes) -> ComboConfig:
-    """The measured b1 recipe above (its rollout settings are unused by the model-free rows)."""
+    """The measured b1 recipe (its rollout settings are unused by the model-free rows)."""
     base = ComboConfig()
     cfg = ComboConfig(
         sac=base.sac.replace(actor_hidden=(64, 64), critic_hidden=(64, 64), actor_lr=1e-3, critic_lr=1e-3,
