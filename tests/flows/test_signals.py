@@ -141,6 +141,29 @@ def reference(tmp_path_factory) -> dict:
     return {"home": home, "results": stage_results(home)}
 
 
+def signal_and_watch(launch: subprocess.Popen, sig: signal.Signals, tree: dict[int, float], seen: dict) -> None:
+    """Send `sig` to the launcher only (as `kill PID` or a scheduler does); record in `seen` how long it
+    took to exit (`stopped_s`, bounded by STOP_S), its exit code, and what of its process tree still
+    runs GONE_S later (`left`)."""
+    t0 = time.monotonic()
+    launch.send_signal(sig)
+    try:
+        launch.wait(timeout=STOP_S)
+    except subprocess.TimeoutExpired:
+        pass
+    seen["stopped_s"], seen["returncode"] = time.monotonic() - t0, launch.poll()
+    poll(lambda: not running(tree), GONE_S)
+    seen["left"] = [(p.pid, " ".join(p.cmdline())) for p in running(tree)]
+
+
+def end_launch(launch: subprocess.Popen, tree: dict[int, float]) -> None:
+    """Whatever a check left running: the launcher, then its tree."""
+    if launch.poll() is None:
+        launch.kill()
+        launch.wait(30)
+    kill_tree(tree)
+
+
 def interrupted_launch(home: Path, cmd: list[str], sig: signal.Signals, hold: int, log: Path) -> dict:
     """Launch held after epoch `hold`, collect its process tree, signal it; what was seen."""
     for stale in (home / "scratch" / "train_combo").glob("*/held"):  # the previous launch's
@@ -162,21 +185,9 @@ def interrupted_launch(home: Path, cmd: list[str], sig: signal.Signals, hold: in
         seen["scratch"] = held[0].parent
         tree = tree_of(launch.pid)
         seen["names"] = [" ".join(p.cmdline()) for p in running(tree)]
-        t0 = time.monotonic()
-        os.kill(launch.pid, sig)
-        try:
-            launch.wait(timeout=STOP_S)
-        except subprocess.TimeoutExpired:
-            pass
-        seen["stopped_s"] = time.monotonic() - t0
-        seen["returncode"] = launch.poll()
-        poll(lambda: not running(tree), GONE_S)
-        seen["left"] = [(p.pid, " ".join(p.cmdline())) for p in running(tree)]
+        signal_and_watch(launch, sig, tree, seen)
     finally:
-        if launch.poll() is None:
-            launch.kill()
-            launch.wait(30)
-        kill_tree(tree)
+        end_launch(launch, tree)
     seen["stderr"] = log.read_text()
     seen["combo"], seen["combo_tmp"] = entries(home, "train_combo"), entries(home, "train_combo", hidden=True)
     seen["evaluate"] = entries(home, "evaluate")
@@ -310,20 +321,9 @@ def expert_chain(tmp_path_factory) -> dict:
                 break
             seen["scratch"] = held[0].parent
             tree = tree_of(launch.pid)
-            t0 = time.monotonic()
-            launch.send_signal(sig)
-            try:
-                launch.wait(timeout=STOP_S)
-            except subprocess.TimeoutExpired:
-                pass
-            seen["stopped_s"], seen["returncode"] = time.monotonic() - t0, launch.poll()
-            poll(lambda: not running(tree), GONE_S)
-            seen["left"] = [(p.pid, " ".join(p.cmdline())) for p in running(tree)]
+            signal_and_watch(launch, sig, tree, seen)
         finally:
-            if launch.poll() is None:
-                launch.kill()
-                launch.wait(30)
-            kill_tree(tree)
+            end_launch(launch, tree)
         seen["stdout"], seen["stderr"] = (root / f"{sig.name}.out").read_text(), (root / f"{sig.name}.err").read_text()
         seen["files"] = sorted(p.name for d in (out, seen["scratch"]) if d.exists() for p in d.iterdir())
     final = None
