@@ -44,8 +44,9 @@ if [ "$what" = grid ] || [ "$what" = all ]; then
   # workers stay busy to the end; each MLflow run is FINISHED as it lands, so `report` shows the runs
   # done so far. (Sessions 5-6 ran it as one launch per (seed, env), from when a grid marked its runs
   # FINISHED only at its end; the cache and checkpoints are the same either way.)
-  combou grid --envs hopper walker2d --variants all --seeds 0 1 2 --profile study --name study \
-    --runner process --workers "$WORKERS"
+  # GRID_ENVS / GRID_SEEDS pick a part of it (session 8 began on a fresh machine: walker2d first).
+  combou grid --envs ${GRID_ENVS:-hopper walker2d} --variants all --seeds ${GRID_SEEDS:-0 1 2} --profile study \
+    --name study --runner process --workers "$WORKERS"
 fi
 if [ "$what" = parity ] || [ "$what" = all ]; then
   # Issue 18: COMBO's bf16 learning parity at the study profile. Hopper b1, seeds 0-2, with bf16
