@@ -18,24 +18,22 @@ Conservative Data Sharing first (`cds.py`), whose weights make the batch means w
 
 from __future__ import annotations
 
-import json
 import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Optional
+from typing import Callable, Optional
 
 import torch
 
 from .allocator import keep_freed_memory
 from .buffers import TransitionBuffer
-from .checkpoint import DivergenceError, atomic_save, check_finite, rng_state, safe_load, set_rng_state
+from .checkpoint import DivergenceError, check_finite
 from .cds import UnlabeledFilter
 from .config import CDSConfig, ComboConfig, ConfigError
 from .errors import CombouError
 from .dynamics import ProbabilisticEnsemble
 from .envs import TerminationFn
-from .evaluation import evaluate
+from .epochs import EpochLoop
 from .rollout import rollout
 from .sac import SAC, Batch, ExtraCriticTerm, PolicyOnBatch, batch_mean
 from .variants import VariantSpec
@@ -64,7 +62,9 @@ def batch_counts(fractions: dict[str, float], batch_size: int) -> dict[str, int]
     return counts
 
 
-class ComboTrainer:
+class ComboTrainer(EpochLoop):
+    stage = "combo"
+
     def __init__(self, data: ComboData, cfg: ComboConfig, variant: VariantSpec, env_id: Optional[str],
                  seed: int = 0, device: str | torch.device = "cpu", checkpoint: Optional[str | Path] = None,
                  eval_refs: Optional[tuple[float, float]] = None,
@@ -110,12 +110,7 @@ class ComboTrainer:
         self.high = torch.tensor(data.action_high, device=self.device)
         # Log-density of the uniform proposal over the action box.
         self.log_uniform_density = -torch.log(self.high - self.low).sum()
-        self.epoch = 0
-        self.step = 0
-        self.history: list[dict[str, float]] = []
-        self.resumed_from: Optional[int] = None
-        if self.checkpoint and self.checkpoint.exists():
-            self._load(safe_load(self.checkpoint, map_location=self.device))
+        self._start_loop()
         self._graph: Optional[_StepGraph] = None
         if cfg.cuda_graphs:
             if self.device.type != "cuda":
@@ -208,62 +203,34 @@ class ComboTrainer:
         self.model_buffer.add(*out)
         return stats
 
-    # --- checkpoints -------------------------------------------------------------------------------
-    def _save(self) -> None:
-        assert self.checkpoint is not None
-        atomic_save({"agent": self.agent.state_dict(), "optim": self.agent.optim_state(),
-                     "sched": self.sched.state_dict() if self.sched else {},
-                     "model_buffer": self.model_buffer.state_dict() if self.model_buffer else {},
-                     "epoch": self.epoch, "step": self.step, "rng": rng_state(),
-                     "history": json.dumps(self.history)}, self.checkpoint)
+    # --- the epoch loop's hooks (epochs.EpochLoop.run) ----------------------------------------------
+    @property
+    def policy(self) -> torch.nn.Module:
+        return self.agent.actor
 
-    def _load(self, st: dict) -> None:
+    def _before_step(self) -> Optional[dict[str, float]]:
+        # A rollout every `rollout.every` steps; its stats are reported with the epoch.
+        if self.uses_model and self.step % self.cfg.rollout.every == 0:
+            return self.do_rollout()
+        return None
+
+    def _end_epoch(self, metrics: dict[str, float]) -> None:
+        if self.sched:
+            self.sched.step()
+        self._guard(metrics)
+
+    def _state(self) -> dict:
+        return {"agent": self.agent.state_dict(), "optim": self.agent.optim_state(),
+                "sched": self.sched.state_dict() if self.sched else {},
+                "model_buffer": self.model_buffer.state_dict() if self.model_buffer else {}}
+
+    def _restore(self, st: dict) -> None:
         self.agent.load_state_dict(st["agent"])
         self.agent.load_optim_state(st["optim"])
         if self.sched:
             self.sched.load_state_dict(st["sched"])
         if self.model_buffer is not None:
             self.model_buffer.load_state_dict(st["model_buffer"])
-        self.epoch, self.step = int(st["epoch"]), int(st["step"])
-        self.history = json.loads(st["history"])
-        set_rng_state(st["rng"])
-        self.resumed_from = self.epoch
-
-    # --- the loop ----------------------------------------------------------------------------------
-    def run(self, progress: Optional[Callable[[int, int], None]] = None) -> Iterator[dict[str, float]]:
-        """Train to `cfg.epochs`, yielding one metrics dict per epoch (key `epoch`, 1-based)."""
-        cfg = self.cfg
-        every = cfg.rollout.every
-        while self.epoch < cfg.epochs:
-            t0 = time.time()
-            acc: dict[str, torch.Tensor] = {}
-            roll: dict[str, float] = {}
-            for _ in range(cfg.steps_per_epoch):
-                if self.uses_model and self.step % every == 0:
-                    roll = self.do_rollout()
-                for k, val in self.train_step().items():
-                    acc[k] = acc[k] + val if k in acc else val
-                self.step += 1
-            self.epoch += 1
-            if self.sched:
-                self.sched.step()
-            metrics = {k: float(v) / cfg.steps_per_epoch for k, v in acc.items()}  # one sync per epoch
-            self._guard(metrics)
-            metrics.update(roll)
-            metrics.update(self.reference_metrics)
-            metrics["time/epoch_s"] = time.time() - t0
-            if self.env_id and cfg.eval_episodes and (self.epoch % cfg.eval_every == 0 or self.epoch == cfg.epochs):
-                te = time.time()
-                metrics.update(evaluate(self.agent.actor, self.env_id, cfg.eval_episodes,
-                                        seed=self.seed * 100_000 + self.epoch * 100, refs=self.eval_refs))
-                metrics["time/eval_s"] = time.time() - te
-            metrics["epoch"] = self.epoch
-            self.history.append(metrics)
-            if self.checkpoint and (self.epoch % cfg.checkpoint_every == 0 or self.epoch == cfg.epochs):
-                self._save()
-            if progress:
-                progress(self.epoch, cfg.epochs)
-            yield metrics
 
     def _guard(self, metrics: dict[str, float]) -> None:
         check_finite("combo", self.epoch, metrics)

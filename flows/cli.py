@@ -151,7 +151,7 @@ def cmd_report(args) -> int:
     if args.drop_after_collapse:
         collapse = CollapseRule(tuple(_short(e) for e in args.collapse_envs), args.collapse_fraction,
                                 args.collapse_min_best)
-    md, pngs = write_report(args.name, args.out, collapse=collapse)
+    md, pngs = write_report(args.name, args.out, collapse=collapse, include=args.include)
     print(md)
     for p in pngs:
         print(p)
@@ -212,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="Table 1 and training curves from MLflow")
     rep.add_argument("--name", default="combou", help="grid name (MLflow experiment)")
     rep.add_argument("--out", default=None, help="directory (default COMBOU_HOME/reports/NAME)")
+    rep.add_argument("--include", action="append", default=[], metavar="DIR",
+                     help="also the runs of an earlier report folder (its runs.csv, evals.csv) that this store "
+                          "lacks; repeatable (flows/report_files.py)")
     rep.add_argument("--drop-after-collapse", action="store_true",
                      help="the paper's Hopper rule: drop evaluations after a sudden collapse (flows/report.py; off by default)")
     rep.add_argument("--collapse-envs", nargs="+", default=["hopper"], help="envs the rule applies to")

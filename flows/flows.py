@@ -39,7 +39,7 @@ from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 from . import lifecycle  # noqa: E402
 from .locks import ProcessSafeLockManager  # noqa: E402
 from .servers import flow_api_server  # noqa: E402
-from .tracking import EpochLogger, Tracker, mark_stale_runs, tracking_uri  # noqa: E402
+from .tracking import EpochLogger, Tracker, mark_stale_runs  # noqa: E402
 
 log = logging.getLogger("combou")
 

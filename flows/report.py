@@ -7,6 +7,7 @@ COMBOU_HOME/reports/<name>/ (or `--out`), all logged to the grid's parent run:
   the best evaluation, both as mean ± std over seeds, the interquartile mean of the final scores with
   a 95% stratified-bootstrap interval (rliable), and the paper's Table 1 beside them;
 - `runs.csv`: one row per run (final, best, returns, COMBO wall time, artifact keys, MLflow run id);
+- `evals.csv`: every evaluation of every run (epoch, score, return, q/push_up), the curves' numbers;
 - `curves_<env>.png`: eval/normalized_score against epoch per variant (smoothed, ± std over seeds);
 - `q_<env>.png`: q/push_up per variant against ref/data_return (the labeled data's discounted
   Monte-Carlo return), the check that the critic is neither running away nor collapsing.
@@ -20,6 +21,9 @@ variant; `runs.csv` a `sweep.<key>` column per axis; and per env and axis, `swee
 plots the final score against the swept value (one line per variant, mean ± std over seeds; log x where
 the values span a decade or more; categorical values, like data sources, in the sweep's order) with
 its numbers in `sweep_<env>.csv`.
+
+`--include DIR` adds the runs of an earlier report folder that this store lacks (a study spread
+over machines, or one that outlived its MLflow store; `report_files.py`); the table marks them.
 
 The collapse rule (`collapse=CollapseRule(...)`, off by default) is the paper's treatment of Hopper:
 "we ignore the data points after the sudden decrease". Written out, for the envs it names: smooth a
@@ -37,7 +41,7 @@ import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -46,6 +50,7 @@ from combou_core.evaluation import final_and_best
 from combou_core.variants import VARIANTS
 from pipeline.store import combou_home
 
+from .report_files import included_records, write_evals
 from .sweep_report import axes_of, write_sweep
 from .sweep_report import points as sweep_points
 from .tracking import Tracker, tracking_uri
@@ -66,7 +71,7 @@ PAPER_NOTES = {("hopper", "cql_uds"): "CQL+UDS, quoted by the paper from Yu et a
 RUNS_CSV_FIELDS = ("env", "variant", "seed", "final", "best", "final_return", "best_return", "evaluations",
                    "dropped_after_collapse", "final_window", "combo_seconds", "q_push_up_last",
                    "ref_data_return", "mlflow_run_id", "artifact_train_combo", "artifact_train_dynamics",
-                   "artifact_train_reward", "artifact_train_bc")
+                   "artifact_train_reward", "artifact_train_bc", "source")
 
 
 @dataclass(frozen=True)
@@ -115,6 +120,10 @@ class RunRecord:
     extra: dict = field(default_factory=dict)
     sweep: dict = field(default_factory=dict)
     """The run's sweep point as tagged: {'data.n_labeled': '1000'} ({} without a sweep)."""
+    source: str = ""
+    """'' for a run of this MLflow store; the report folder it was read from (`--include`) otherwise."""
+    summary: Optional[dict] = None
+    """An included run without evaluation rows: its runs.csv numbers (final, best, ...), used as they are."""
 
     def __post_init__(self):
         if self.keep < 0:
@@ -122,22 +131,34 @@ class RunRecord:
 
     @property
     def final(self) -> float:
+        if self.summary:
+            return self.summary["final"]
         return final_and_best(self.scores[: self.keep], self.final_window)[0]
 
     @property
     def best(self) -> float:
+        if self.summary:
+            return self.summary["best"]
         return final_and_best(self.scores[: self.keep], self.final_window)[1]
 
     def row(self) -> dict:
-        final_r, best_r = final_and_best(self.returns[: self.keep], self.final_window)
         q = self.push_up[1]
-        return {"env": self.env, "variant": self.variant, "seed": self.seed, "final": round(self.final, 3),
-                "best": round(self.best, 3), "final_return": round(final_r, 2), "best_return": round(best_r, 2),
-                "evaluations": len(self.scores), "dropped_after_collapse": len(self.scores) - self.keep,
+        if self.summary:
+            numbers = dict(self.summary)
+        else:
+            final_r, best_r = final_and_best(self.returns[: self.keep], self.final_window)
+            numbers = {"final": round(self.final, 3), "best": round(self.best, 3), "final_return": round(final_r, 2),
+                       "best_return": round(best_r, 2), "evaluations": len(self.scores),
+                       "dropped_after_collapse": len(self.scores) - self.keep,
+                       "q_push_up_last": round(float(q[-1]), 2) if len(q) else ""}
+        return {"env": self.env, "variant": self.variant, "seed": self.seed, **numbers,
                 "final_window": self.final_window, "mlflow_run_id": self.run_id,
-                "q_push_up_last": round(float(q[-1]), 2) if len(q) else "",
                 "ref_data_return": round(self.ref_return, 2) if self.ref_return is not None else "", **self.extra,
-                **{f"sweep.{k}": v for k, v in self.sweep.items()}}
+                "source": self.source or "store", **{f"sweep.{k}": v for k, v in self.sweep.items()}}
+
+    @property
+    def ident(self) -> tuple:
+        return (self.env, self.variant, self.seed, tuple(sorted(self.sweep.items())))
 
     @property
     def point(self) -> str:
@@ -231,8 +252,11 @@ def records(tr: Tracker, children, collapse: Optional[CollapseRule] = None) -> l
         if collapse is not None and env in collapse.envs:
             rec.keep = collapse.cut(scores)
         out.append(rec)
-    return sorted(out, key=lambda x: (x.env, list(VARIANTS).index(x.variant) if x.variant in VARIANTS else 99,
-                                      x.point, x.seed))
+    return sorted(out, key=_order)
+
+
+def _order(r: RunRecord) -> tuple:
+    return (r.env, list(VARIANTS).index(r.variant) if r.variant in VARIANTS else 99, r.point, r.seed)
 
 
 def _paper_cell(p) -> str:
@@ -274,12 +298,18 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
             p = PAPER.get((e, v))
             i = iqm.get(v)
             desc = VARIANTS[v].description if v in VARIANTS else ""
-            per_seed = ", ".join(f"s{r.seed}: {r.final:.1f}" + (f" (cut at eval {r.keep + 1})" if r.keep < len(r.scores) else "")
-                                 for r in rs)
+            per_seed = ", ".join(f"s{r.seed}: {r.final:.1f}" + ("†" if r.source else "")
+                                 + (f" (cut at eval {r.keep + 1})" if r.keep < len(r.scores) else "") for r in rs)
             lines.append(f"| {v.upper()} {desc} | {len(rs)} | {_mean_std([r.final for r in rs])} | "
                          f"{f'{i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}]' if i else '—'} | {_mean_std([r.best for r in rs])} | "
                          f"{_paper_cell(p)} | {per_seed} |")
         notes = [f"\\* {note}." for (pe, pv), note in PAPER_NOTES.items() if pe == e and pv in by_v]
+        included = [r for rs in by_v.values() for r in rs if r.source]
+        if included:
+            notes.append(f"† read from an earlier report ({', '.join(sorted({f'`{r.source}`' for r in included}))}; "
+                         "`combou report --include`), not from this MLflow store"
+                         + ("; without evaluation rows there, so no curve and no collapse rule"
+                            if any(r.summary for r in included) else "") + ".")
         lines += [""] + notes + ([""] if notes else [])
     return "\n".join(lines)
 
@@ -328,10 +358,17 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: t
 
 
 def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run_id: Optional[str] = None,
-                 collapse: Optional[CollapseRule] = None):
+                 collapse: Optional[CollapseRule] = None, include: Sequence[str] = ()):
     tr, parent, children = collect(name, parent_run_id)
     recs = records(tr, children, collapse)
     recs = [r for r in recs if len(r.scores)]
+    if include:  # read before anything is written: `--out` may be one of them
+        extra = included_records(include, {r.ident for r in recs})
+        if collapse is not None:
+            for r in extra:
+                if r.env in collapse.envs and not r.summary:
+                    r.keep = collapse.cut(r.scores)
+        recs = sorted(recs + extra, key=_order)
     if not recs:
         raise CombouError(f"grid {parent} in {name!r} has no finished runs with evaluations to report")
     out = Path(out_dir) if out_dir else combou_home() / "reports" / name
@@ -348,6 +385,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
         w.writeheader()
         for r in recs:
             w.writerow(r.row())
+    write_evals(recs, out / "evals.csv")
     pngs = [p for p in sweep_files if p.suffix == ".png"]
     for e in sorted({r.env for r in recs}):
         for kind in ("curves", "q"):
@@ -359,7 +397,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
     if gifs:
         full += "\n" + policies_markdown(gifs, out) + "\n"
     (out / "report.md").write_text(full)
-    for p in [out / "table1.md", out / "runs.csv", out / "report.md", *pngs, *(f for f in sweep_files if f.suffix == ".csv")]:
+    for p in [out / "table1.md", out / "runs.csv", out / "evals.csv", out / "report.md", *pngs, *(f for f in sweep_files if f.suffix == ".csv")]:
         tr.log_artifact(parent, p, "report")
     for _, g in gifs:
         tr.log_artifact(parent, g, "report/videos")
@@ -373,6 +411,8 @@ def policy_gifs(tr: Tracker, recs: list[RunRecord], out: Path) -> list[tuple[Run
 
     found = []
     for r in recs:
+        if r.source:  # an included run: not in this store
+            continue
         names = sorted(a.path for a in tr.client.list_artifacts(r.run_id, "videos") if a.path.endswith(".gif"))
         if not names:
             continue

@@ -78,10 +78,11 @@ def mlflow_ui(host: str = LOOPBACK, port: int = 5000, page: Optional[str] = None
                 print(f"no browser found to open; open {page} by hand", file=sys.stderr, flush=True)
         return srv.wait(timeout=float("inf"), interval=5.0)  # noting its workers every 5 s
     except _Stop as e:
+        first = e.signum  # `e` is unbound once the except block ends; the handler may run later
         if srv is not None:
             def at_once(signum, frame):  # a second signal while it stops
                 srv._signal(signal.SIGKILL)
-                os._exit(128 + e.signum)
+                os._exit(128 + first)
 
             for s in before:
                 signal.signal(s, at_once)

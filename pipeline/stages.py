@@ -41,7 +41,7 @@ from combou_core.bc import BCTrainer
 from combou_core.combo import ComboData, ComboTrainer
 from combou_core.config import BCConfig, CDSConfig, ComboConfig, EnsembleConfig
 from combou_core.dynamics import ProbabilisticEnsemble, train_ensemble
-from combou_core.envs import REF_RETURNS, env_spec, resolve_env_id, short_name, termination_fn
+from combou_core.envs import env_spec, resolve_env_id, short_name, termination_fn
 from combou_core.errors import CombouError
 from combou_core.evaluation import discounted_returns, evaluate, final_and_best
 from combou_core.labeling import rewards_for

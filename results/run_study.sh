@@ -54,7 +54,8 @@ if [ "$what" = parity ] || [ "$what" = all ]; then
   # the precision; the dynamics and reward models, whose parity is shown, are the grid's own). Run it
   # after the grid: a model the grid has not made yet would be made here in bf16 and, its key being
   # the same, reused by the grid's fp32 runs (session 7 ran seeds 0 1 beside the grid, 2 after it).
-  combou grid --envs hopper --variants b1 --seeds 0 1 2 --profile study --name study-bf16 \
+  # PAR_SEEDS picks seeds (session 8: 1 2; seed 0's run, from session 7, is in results/README.md).
+  combou grid --envs hopper --variants b1 --seeds ${PAR_SEEDS:-0 1 2} --profile study --name study-bf16 \
     --set run.matmul_precision=bf16 --runner process --workers 1
 fi
 if [ "$what" = crosscheck ] || [ "$what" = all ]; then
@@ -77,7 +78,8 @@ if [ "$what" = crosscheck ] || [ "$what" = all ]; then
 fi
 if [ "$what" = baselines ] || [ "$what" = all ]; then
   # Issue 15: CQL+UDS, CDS+UDS and BC in the grid's experiment, so the report's table has their rows.
-  combou grid --envs hopper walker2d --variants cql_uds cds_uds bc --seeds 0 1 2 --profile study --name study \
+  # BASE_VARIANTS picks some of them (session 8 ran bc first: minutes a run).
+  combou grid --envs hopper walker2d --variants ${BASE_VARIANTS:-cql_uds cds_uds bc} --seeds 0 1 2 --profile study --name study \
     --runner process --workers "$WORKERS"
 fi
 if [ "$what" = sweeps ] || [ "$what" = all ]; then
@@ -90,8 +92,11 @@ if [ "$what" = sweeps ] || [ "$what" = all ]; then
     --runner process --workers "$WORKERS"
 fi
 if [ "$what" = report ] || [ "$what" = all ]; then
-  combou report --name study --out "$ROOT/results/study"
-  combou report --name study-pushdown-variant --out "$ROOT/results/pushdown-variant"
+  # --include keeps the runs already committed that this store lacks (session 8 began on a fresh
+  # machine: sessions 5-7's store was gone, their runs are in results/ only).
+  combou report --name study --out "$ROOT/results/study" --include "$ROOT/results/study"
+  combou report --name study-pushdown-variant --out "$ROOT/results/pushdown-variant" \
+    --include "$ROOT/results/pushdown-variant" || true  # once this store has that grid
   combou report --name study-bf16 --out "$ROOT/results/bf16-parity" || true  # once the parity step ran
   combou report --name label-budget --out "$ROOT/results/label-budget" || true  # once the sweeps ran
   combou report --name u-quality --out "$ROOT/results/u-quality" || true

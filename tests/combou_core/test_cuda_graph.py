@@ -12,7 +12,7 @@ from combou_core.config import ComboConfig, ConfigError, EnsembleConfig
 from combou_core.dynamics import ProbabilisticEnsemble
 from combou_core.variants import VARIANTS
 
-from conftest import tiny_combo_config
+from core_testlib import tiny_combo_config
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
 

@@ -154,6 +154,65 @@ def test_report_writes_table_runs_csv_and_pngs(first_grid, home, tmp_path):
             assert float(row["final"]) == pytest.approx(scores[:keep][-int(row["final_window"]):].mean(), abs=1e-3)
 
 
+def test_report_writes_every_evaluation_and_includes_an_earlier_reports_runs(first_grid, home, tmp_path, capsys):
+    import csv
+
+    from flows.report import write_report
+
+    write_report("t-grid", out_dir=str(tmp_path / "a"))
+    rows = list(csv.DictReader(open(tmp_path / "a" / "runs.csv")))
+    evals = list(csv.DictReader(open(tmp_path / "a" / "evals.csv")))
+    tr, _ = _runs("t-grid")
+    for row in rows:  # evals.csv holds each run's whole eval/normalized_score history
+        hist = sorted(tr.client.get_metric_history(row["mlflow_run_id"], "eval/normalized_score"), key=lambda h: h.step)
+        mine = [e for e in evals if e["mlflow_run_id"] == row["mlflow_run_id"]]
+        assert [(int(e["epoch"]), float(e["normalized_score"])) for e in mine] == [(h.step, h.value) for h in hist]
+        assert row["source"] == "store"
+
+    # Two earlier reports of runs this store lacks (other seeds): one with evals.csv, one without.
+    def earlier(folder, seed, with_evals):
+        folder.mkdir()
+        with open(folder / "runs.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            for row in rows:
+                w.writerow({**row, "seed": seed, "final": float(row["final"]) + (0 if with_evals else 1000)})
+        if with_evals:
+            with open(folder / "evals.csv", "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(evals[0]))
+                w.writeheader()
+                w.writerows({**e, "seed": seed} for e in evals)
+
+    earlier(tmp_path / "b", 7, True)
+    earlier(tmp_path / "c", 8, False)
+    md, _ = write_report("t-grid", out_dir=str(tmp_path / "d"), include=[str(tmp_path / "b"), str(tmp_path / "c")])
+    got = {(r["variant"], int(r["seed"])): r for r in csv.DictReader(open(tmp_path / "d" / "runs.csv"))}
+    assert len(got) == 3 * len(rows)
+    for row in rows:
+        v = row["variant"]
+        assert got[(v, 0)]["source"] == "store"
+        # with evaluation rows: final and best recomputed from them, so the same as the store's run
+        assert float(got[(v, 7)]["final"]) == pytest.approx(float(row["final"]), abs=1e-3)
+        assert got[(v, 7)]["source"] == str(tmp_path / "b")
+        # without: runs.csv's own numbers, as they were
+        assert float(got[(v, 8)]["final"]) == pytest.approx(float(row["final"]) + 1000, abs=1e-3)
+    assert "s7: " in md and "†" in md and "so no curve" in md
+    assert "| B1 COMBO on L only | 3 |" in md
+    d_evals = list(csv.DictReader(open(tmp_path / "d" / "evals.csv")))
+    assert len(d_evals) == 2 * len(evals)  # the store's runs and b's; c's runs have none
+
+    # A report that includes its own folder is unchanged by it (the study's results/ is kept this way).
+    before = (tmp_path / "d" / "runs.csv").read_text()
+    write_report("t-grid", out_dir=str(tmp_path / "d"), include=[str(tmp_path / "d")])
+    assert (tmp_path / "d" / "runs.csv").read_text() == before
+
+    # A folder with no runs.csv: one line, exit 2, nothing written.
+    capsys.readouterr()
+    assert main(["report", "--name", "t-grid", "--out", str(tmp_path / "e"), "--include", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no runs.csv in" in err[0] and not (tmp_path / "e").exists()
+
+
 def test_collapse_rule_cuts_at_the_first_sudden_drop():
     import numpy as np
 
