@@ -387,7 +387,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
             w.writerow(r.row())
     write_evals(recs, out / "evals.csv")
     pngs = [p for p in sweep_files if p.suffix == ".png"]
-    for e in sorted({r.env for r in recs}):
+    for e in sorted({r.env for r in recs if len(r.scores)}):  # not for an env of included summaries only
         for kind in ("curves", "q"):
             png = out / f"{kind}_{e}.png"
             _plot(recs, e, kind, png, tuple(sweep_points(recs, axes)) if axes else ("",))

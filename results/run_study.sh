@@ -61,6 +61,8 @@ fi
 if [ "$what" = crosscheck ] || [ "$what" = all ]; then
   # BC on L (3 seeds) and d3rlpy 1.1.1's COMBO (b1, UDS; 2 seeds), same splits, same 100k steps.
   # crosscheck.py appends rows; a (method, env, variant, seed) that already has its row is skipped.
+  # A fresh machine starts from the committed rows (the snapshot's results/crosscheck.csv).
+  [ -f "$STUDY/crosscheck.csv" ] || cp results/crosscheck.csv "$STUDY/crosscheck.csv"
   have() { grep -q "^$1,$2,$3,$4," "$STUDY/crosscheck.csv" 2>/dev/null; }
   bash "$ROOT/bench/setup_d3rlpy.sh"
   for env in hopper walker2d; do
@@ -92,13 +94,20 @@ if [ "$what" = sweeps ] || [ "$what" = all ]; then
     --runner process --workers "$WORKERS"
 fi
 if [ "$what" = report ] || [ "$what" = all ]; then
-  # --include keeps the runs already committed that this store lacks (session 8 began on a fresh
-  # machine: sessions 5-7's store was gone, their runs are in results/ only).
-  combou report --name study --out "$ROOT/results/study" --include "$ROOT/results/study"
-  combou report --name study-pushdown-variant --out "$ROOT/results/pushdown-variant" \
-    --include "$ROOT/results/pushdown-variant" || true  # once this store has that grid
-  combou report --name study-bf16 --out "$ROOT/results/bf16-parity" || true  # once the parity step ran
-  combou report --name label-budget --out "$ROOT/results/label-budget" || true  # once the sweeps ran
-  combou report --name u-quality --out "$ROOT/results/u-quality" || true
+  # Each report keeps the runs already committed that this store lacks: --include of its own folder
+  # and of results/earlier/ (the reports of sessions 5-7's store, gone with that machine; session 8
+  # began on a fresh one). The paths are the snapshot's, that is, what is committed.
+  report() {  # GRID_NAME RESULTS_DIR
+    local args=() d
+    for d in "results/$2" "results/earlier/$2"; do
+      if [ -f "$d/runs.csv" ]; then args+=(--include "$d"); fi
+    done
+    combou report --name "$1" --out "$ROOT/results/$2" "${args[@]}"
+  }
+  report study study
+  report study-pushdown-variant pushdown-variant || true  # once this store has that grid
+  report study-bf16 bf16-parity || true  # once the parity step ran
+  report label-budget label-budget || true  # once the sweeps ran
+  report u-quality u-quality || true
   [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
 fi

@@ -170,13 +170,13 @@ def test_report_writes_every_evaluation_and_includes_an_earlier_reports_runs(fir
         assert row["source"] == "store"
 
     # Two earlier reports of runs this store lacks (other seeds): one with evals.csv, one without.
-    def earlier(folder, seed, with_evals):
+    def earlier(folder, seed, with_evals, env="hopper"):
         folder.mkdir()
         with open(folder / "runs.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
             w.writeheader()
             for row in rows:
-                w.writerow({**row, "seed": seed, "final": float(row["final"]) + (0 if with_evals else 1000)})
+                w.writerow({**row, "env": env, "seed": seed, "final": float(row["final"]) + (0 if with_evals else 1000)})
         if with_evals:
             with open(folder / "evals.csv", "w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=list(evals[0]))
@@ -184,7 +184,7 @@ def test_report_writes_every_evaluation_and_includes_an_earlier_reports_runs(fir
                 w.writerows({**e, "seed": seed} for e in evals)
 
     earlier(tmp_path / "b", 7, True)
-    earlier(tmp_path / "c", 8, False)
+    earlier(tmp_path / "c", 8, False, env="walker2d")
     md, _ = write_report("t-grid", out_dir=str(tmp_path / "d"), include=[str(tmp_path / "b"), str(tmp_path / "c")])
     got = {(r["variant"], int(r["seed"])): r for r in csv.DictReader(open(tmp_path / "d" / "runs.csv"))}
     assert len(got) == 3 * len(rows)
@@ -197,7 +197,9 @@ def test_report_writes_every_evaluation_and_includes_an_earlier_reports_runs(fir
         # without: runs.csv's own numbers, as they were
         assert float(got[(v, 8)]["final"]) == pytest.approx(float(row["final"]) + 1000, abs=1e-3)
     assert "s7: " in md and "†" in md and "so no curve" in md
-    assert "| B1 COMBO on L only | 3 |" in md
+    assert "| B1 COMBO on L only | 2 |" in md and "## walker2d" in md
+    # an env whose runs all lack evaluation rows gets no (empty) figure
+    assert (tmp_path / "d" / "curves_hopper.png").exists() and not (tmp_path / "d" / "curves_walker2d.png").exists()
     d_evals = list(csv.DictReader(open(tmp_path / "d" / "evals.csv")))
     assert len(d_evals) == 2 * len(evals)  # the store's runs and b's; c's runs have none
 
