@@ -3,11 +3,12 @@
 # (finished stages are cache hits, an interrupted COMBO stage resumes from its checkpoint), so a
 # killed machine continues with `bash results/run_study.sh` again.
 #
-#   STUDY=~/combou-study bash results/run_study.sh [pushdown|grid|parity|crosscheck|baselines|sweeps|report|all]
+#   STUDY=~/combou-study bash results/run_study.sh [pushdown|grid|parity|candidates|crosscheck|baselines|sweeps|report|all]
 #   (default all: every step, in that order)
 #
-# It runs from a snapshot of this checkout's HEAD ($STUDY/code, remade when HEAD moves; artifact keys
-# hash configs, not code, so a new snapshot reuses every cached stage) so that editing the checkout
+# It runs from a snapshot of this checkout's HEAD ($STUDY/code-<commit>, one per commit, so steps run at
+# once or a step still running keep theirs; artifact keys hash configs, not code, so a new snapshot
+# reuses every cached stage) so that editing the checkout
 # never reaches a running worker, with the checkout's .venv
 # (`make install` first). Two jobs at a time on a 2-core machine, niced, one torch thread each.
 set -euo pipefail
@@ -17,14 +18,19 @@ PY="$ROOT/.venv/bin/python"
 WORKERS="${WORKERS:-2}"
 mkdir -p "$STUDY"
 head="$(git -C "$ROOT" rev-parse HEAD)"
-if [ "$(cat "$STUDY/code/.commit" 2>/dev/null)" != "$head" ]; then  # a newer HEAD: a fresh snapshot
-  rm -rf "$STUDY/code"
-  git -C "$ROOT" archive --format=tar HEAD --prefix=code/ | tar -x -C "$STUDY"
-  echo "$head" > "$STUDY/code/.commit"
-fi
-[ -e "$STUDY/code/bench/.venv-d3rlpy" ] || ln -sfn "$ROOT/bench/.venv-d3rlpy" "$STUDY/code/bench/.venv-d3rlpy"
-cd "$STUDY/code"
-export COMBOU_HOME="${COMBOU_HOME:-$STUDY/home}" PYTHONPATH="$STUDY/code" OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
+CODE="$STUDY/code-${head:0:12}"  # one snapshot per commit: a step still running keeps its own
+(
+  flock 9  # steps started at once make the snapshot once
+  if [ ! -f "$CODE/.commit" ]; then
+    rm -rf "$CODE.tmp" && mkdir -p "$CODE.tmp"
+    git -C "$ROOT" archive --format=tar HEAD | tar -x -C "$CODE.tmp"
+    echo "$head" > "$CODE.tmp/.commit"
+    ln -sfn "$ROOT/bench/.venv-d3rlpy" "$CODE.tmp/bench/.venv-d3rlpy"
+    mv "$CODE.tmp" "$CODE"
+  fi
+) 9>"$STUDY/.snapshot.lock"
+cd "$CODE"
+export COMBOU_HOME="${COMBOU_HOME:-$STUDY/home}" PYTHONPATH="$CODE" OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
 combou() { nice -n 10 "$PY" -m flows.cli "$@"; }
 what="${1:-all}"
 
@@ -57,6 +63,15 @@ if [ "$what" = parity ] || [ "$what" = all ]; then
   # PAR_SEEDS picks seeds (session 8: 1 2; seed 0's run, from session 7, is in results/README.md).
   combou grid --envs hopper --variants b1 --seeds ${PAR_SEEDS:-0 1 2} --profile study --name study-bf16 \
     --set run.matmul_precision=bf16 --runner process --workers 1
+fi
+if [ "$what" = candidates ] || [ "$what" = all ]; then
+  # Issue 13: a second candidate for the study profile at the same wall time as the chosen one:
+  # 256x256 nets (36 ms a step against 14) for 50k steps, evaluated every epoch so that it has as many
+  # evaluations (50) and its final window is the same share of the run. The chosen candidate's curve is
+  # the main grid's hopper b1 seed 0.
+  combou grid --envs hopper --variants b1 --seeds 0 --profile study --name study-candidates \
+    --set combo.sac.actor_hidden=[256,256] --set combo.sac.critic_hidden=[256,256] \
+    --set combo.epochs=50 --set combo.eval_every=1 --set combo.checkpoint_every=1 --runner process --workers 1
 fi
 if [ "$what" = crosscheck ] || [ "$what" = all ]; then
   # BC on L (3 seeds) and d3rlpy 1.1.1's COMBO (b1, UDS; 2 seeds), same splits, same 100k steps.
@@ -107,6 +122,7 @@ if [ "$what" = report ] || [ "$what" = all ]; then
   report study study
   report study-pushdown-variant pushdown-variant || true  # once this store has that grid
   report study-bf16 bf16-parity || true  # once the parity step ran
+  report study-candidates candidates || true
   report label-budget label-budget || true  # once the sweeps ran
   report u-quality u-quality || true
   [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
