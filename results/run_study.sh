@@ -50,8 +50,9 @@ if [ "$what" = grid ] || [ "$what" = all ]; then
   # workers stay busy to the end; each MLflow run is FINISHED as it lands, so `report` shows the runs
   # done so far. (Sessions 5-6 ran it as one launch per (seed, env), from when a grid marked its runs
   # FINISHED only at its end; the cache and checkpoints are the same either way.)
-  # GRID_ENVS / GRID_SEEDS pick a part of it (session 8 began on a fresh machine: walker2d first).
-  combou grid --envs ${GRID_ENVS:-hopper walker2d} --variants all --seeds ${GRID_SEEDS:-0 1 2} --profile study \
+  # GRID_ENVS / GRID_VARIANTS / GRID_SEEDS pick a part of it (session 8 began on a fresh machine:
+  # walker2d first, and hopper b1's fp32 seeds 1-2 before the parity step makes their models).
+  combou grid --envs ${GRID_ENVS:-hopper walker2d} --variants ${GRID_VARIANTS:-all} --seeds ${GRID_SEEDS:-0 1 2} --profile study \
     --name study --runner process --workers "$WORKERS"
 fi
 if [ "$what" = parity ] || [ "$what" = all ]; then
