@@ -1,6 +1,6 @@
 """`combou report`: the paper's Table 1 and Figures 3-4 from MLflow.
 
-Reads an experiment's newest finished child run per (env, variant, seed) and writes, to
+Reads an experiment's newest finished (or diverged) child run per (env, variant, seed) and writes, to
 COMBOU_HOME/reports/<name>/ (or `--out`), all logged to the grid's parent run:
 
 - `table1.md`: per env and variant, the final score (mean of the last `run.final_window` evaluations),
@@ -22,6 +22,12 @@ plots the final score against the swept value (one line per variant, mean ± std
 the values span a decade or more; categorical values, like data sources, in the sweep's order) with
 its numbers in `sweep_<env>.csv`.
 
+A run that diverged (its train_combo stage stopped with a DivergenceError: Q beyond `combo.max_abs_q`
+or a non-finite value) is a result, not a gap: it is listed per seed as diverged, with the epoch, kept
+out of the mean, std and IQM (the table counts it beside the seeds), written to `runs.csv` with status
+`diverged` and the evaluations it had, and drawn as a dashed line in the curves. Runs that failed for
+any other reason (a crash, a kill) are not results and are left out; rerunning the grid retries them.
+
 `--include DIR` adds the runs of an earlier report folder that this store lacks (a study spread
 over machines, or one that outlived its MLflow store; `report_files.py`); the table marks them.
 
@@ -37,6 +43,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import re
 import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -71,7 +78,7 @@ PAPER_NOTES = {("hopper", "cql_uds"): "CQL+UDS, quoted by the paper from Yu et a
 RUNS_CSV_FIELDS = ("env", "variant", "seed", "final", "best", "final_return", "best_return", "evaluations",
                    "dropped_after_collapse", "final_window", "combo_seconds", "q_push_up_last",
                    "ref_data_return", "mlflow_run_id", "artifact_train_combo", "artifact_train_dynamics",
-                   "artifact_train_reward", "artifact_train_bc", "source")
+                   "artifact_train_reward", "artifact_train_bc", "source", "status", "error")
 
 
 @dataclass(frozen=True)
@@ -124,6 +131,17 @@ class RunRecord:
     """'' for a run of this MLflow store; the report folder it was read from (`--include`) otherwise."""
     summary: Optional[dict] = None
     """An included run without evaluation rows: its runs.csv numbers (final, best, ...), used as they are."""
+    error: str = ""
+    """Why a diverged run stopped ('' for a finished one)."""
+
+    @property
+    def diverged(self) -> bool:
+        return bool(self.error)
+
+    @property
+    def diverged_at(self) -> str:
+        m = re.search(r"diverged at epoch (\d+)", self.error)
+        return f"diverged at epoch {m.group(1)}" if m else "diverged"
 
     def __post_init__(self):
         if self.keep < 0:
@@ -151,10 +169,12 @@ class RunRecord:
                        "best_return": round(best_r, 2), "evaluations": len(self.scores),
                        "dropped_after_collapse": len(self.scores) - self.keep,
                        "q_push_up_last": round(float(q[-1]), 2) if len(q) else ""}
+        numbers = {k: "" if isinstance(v, float) and v != v else v for k, v in numbers.items()}  # NaN: no evaluation
         return {"env": self.env, "variant": self.variant, "seed": self.seed, **numbers,
                 "final_window": self.final_window, "mlflow_run_id": self.run_id,
                 "ref_data_return": round(self.ref_return, 2) if self.ref_return is not None else "", **self.extra,
-                "source": self.source or "store", **{f"sweep.{k}": v for k, v in self.sweep.items()}}
+                "source": self.source or "store", "status": "diverged" if self.error else "finished",
+                "error": self.error, **{f"sweep.{k}": v for k, v in self.sweep.items()}}
 
     @property
     def ident(self) -> tuple:
@@ -211,15 +231,22 @@ def collect(name: str, parent_run_id: Optional[str] = None):
         if not parents:
             raise CombouError(f"no grid in MLflow experiment {name!r} (store {tr.uri}): run `combou grid --name {name}` first")
         parent_run_id = parents[0].info.run_id
-        filt = "tags.`combou.role` = 'run' and attributes.status = 'FINISHED'"
+        filt = "tags.`combou.role` = 'run'"
     else:
         filt = f"tags.`mlflow.parentRunId` = '{parent_run_id}'"
     runs = c.search_runs([tr.experiment_id], filt, max_results=5000, order_by=["attributes.start_time DESC"])
     latest: dict = {}
     for r in runs:
+        if not (r.info.status == "FINISHED" or _diverged(r)):
+            continue
         ident = (r.data.tags.get("env"), r.data.tags.get("variant"), r.data.tags.get("seed"), _sweep_tags(r))
         latest.setdefault(ident, r)
     return tr, parent_run_id, list(latest.values())
+
+
+def _diverged(run) -> bool:
+    """A FAILED run whose training stopped on a DivergenceError (a result: the method blew up)."""
+    return run.info.status == "FAILED" and "DivergenceError" in run.data.tags.get("combou.error", "")
 
 
 def _sweep_tags(run) -> tuple:
@@ -248,7 +275,8 @@ def records(tr: Tracker, children, collapse: Optional[CollapseRule] = None) -> l
                  **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "")
                     for s in ("train_combo", "train_dynamics", "train_reward", "train_bc")}}
         rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, push_up=push_up,
-                        ref_return=float(ref[-1]) if len(ref) else None, extra=extra, sweep=dict(_sweep_tags(r)))
+                        ref_return=float(ref[-1]) if len(ref) else None, extra=extra, sweep=dict(_sweep_tags(r)),
+                        error=r.data.tags.get("combou.error", "") if _diverged(r) else "")
         if collapse is not None and env in collapse.envs:
             rec.keep = collapse.cut(scores)
         out.append(rec)
@@ -289,21 +317,29 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
         for r in recs:
             if r.env == e and r.point == point:
                 by_v[r.variant].append(r)
-        iqm = iqm_interval({v: [r.final for r in rs] for v, rs in by_v.items()})
+        iqm = iqm_interval({v: [r.final for r in rs if not r.diverged] for v, rs in by_v.items()})
         lines += [f"## {e}" + (f": {point}" if point else ""), "",
                   "| method | seeds | final | final IQM [95% CI] | best | paper | final per seed |",
                   "|---|---|---|---|---|---|---|"]
         for v in sorted(by_v, key=lambda v: list(VARIANTS).index(v) if v in VARIANTS else 99):
             rs = by_v[v]
+            done = [r for r in rs if not r.diverged]
+            n_div = len(rs) - len(done)
             p = PAPER.get((e, v))
             i = iqm.get(v)
             desc = VARIANTS[v].description if v in VARIANTS else ""
-            per_seed = ", ".join(f"s{r.seed}: {r.final:.1f}" + ("†" if r.source else "")
+            per_seed = ", ".join(f"s{r.seed}: " + (f"✗ {r.diverged_at}" if r.diverged else f"{r.final:.1f}")
+                                 + ("†" if r.source else "")
                                  + (f" (cut at eval {r.keep + 1})" if r.keep < len(r.scores) else "") for r in rs)
-            lines.append(f"| {v.upper()} {desc} | {len(rs)} | {_mean_std([r.final for r in rs])} | "
-                         f"{f'{i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}]' if i else '—'} | {_mean_std([r.best for r in rs])} | "
+            lines.append(f"| {v.upper()} {desc} | {len(done)}" + (f" + {n_div} diverged" if n_div else "")
+                         + f" | {_mean_std([r.final for r in done])} | "
+                         f"{f'{i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}]' if i else '—'} | {_mean_std([r.best for r in done])} | "
                          f"{_paper_cell(p)} | {per_seed} |")
         notes = [f"\\* {note}." for (pe, pv), note in PAPER_NOTES.items() if pe == e and pv in by_v]
+        if any(r.diverged for rs in by_v.values() for r in rs):
+            notes.append("✗ diverged: training stopped when Q passed `combo.max_abs_q` or a value became non-finite "
+                         "(the error is in `runs.csv`); such runs are counted beside the seeds, kept out of the mean, "
+                         "std and IQM, and drawn dashed in the curves.")
         included = [r for rs in by_v.values() for r in rs if r.source]
         if included:
             notes.append(f"† read from an earlier report ({', '.join(sorted({f'`{r.source}`' for r in included}))}; "
@@ -326,20 +362,35 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: t
     fig, ax = plt.subplots(figsize=(7, 4.5))
     # one line per variant, or per variant and sweep point in a sweep grid
     rank = {p: i for i, p in enumerate(point_order)}
+    tops: list[float] = []  # the highest point of each finished run's line
     groups = sorted({(r.variant, r.point) for r in recs if r.env == env and r.variant in VARIANTS},
                     key=lambda g: (list(VARIANTS).index(g[0]), rank.get(g[1], len(rank)), g[1]))
     for v, point in groups:
         rs = [r for r in recs if r.env == env and r.variant == v and r.point == point]
-        series = [(r.epochs[: r.keep], smooth(r.scores[: r.keep])) if kind == "curves" else r.push_up for r in rs]
-        series = [(x, y) for x, y in series if len(x)]
-        if not series:
-            continue
-        n = min(len(x) for x, _ in series)
-        ys = np.stack([y[:n] for _, y in series])
-        mean, std = ys.mean(0), ys.std(0)
         what = f"{v.upper()} {VARIANTS[v].description}" + (f", {point}" if point else "")
-        ax.plot(series[0][0][:n], mean, label=f"{what} (n={len(series)})")
-        ax.fill_between(series[0][0][:n], mean - std, mean + std, alpha=0.2)
+
+        def curve(r):
+            return (r.epochs[: r.keep], smooth(r.scores[: r.keep])) if kind == "curves" else r.push_up
+
+        series = [curve(r) for r in rs if not r.diverged]
+        series = [(x, y) for x, y in series if len(x)]
+        color = None
+        tops += [float(np.max(y)) for _, y in series]
+        if series:
+            n = min(len(x) for x, _ in series)
+            ys = np.stack([y[:n] for _, y in series])
+            mean, std = ys.mean(0), ys.std(0)
+            line, = ax.plot(series[0][0][:n], mean, label=f"{what} (n={len(series)})")
+            ax.fill_between(series[0][0][:n], mean - std, mean + std, alpha=0.2)
+            color = line.get_color()
+        for r in rs:  # a diverged run on its own, to where it stopped
+            x, y = curve(r)
+            if r.diverged and len(x):
+                line, = ax.plot(x, y, ls="--", lw=1, color=color, label=f"{what}, s{r.seed} ({r.diverged_at})")
+                color = line.get_color()
+    if kind == "q" and tops:  # a diverged run's Q (up to max_abs_q) would flatten every other line
+        ref = next((r.ref_return for r in recs if r.env == env and r.ref_return is not None), 0.0)
+        ax.set_ylim(top=1.5 * max(max(tops), ref))
     if kind == "curves":
         ax.set_ylabel("normalized score")
         ax.set_title(f"{env}: evaluation during training (smoothed, ± std over seeds)")
@@ -361,7 +412,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
                  collapse: Optional[CollapseRule] = None, include: Sequence[str] = ()):
     tr, parent, children = collect(name, parent_run_id)
     recs = records(tr, children, collapse)
-    recs = [r for r in recs if len(r.scores)]
+    recs = [r for r in recs if len(r.scores) or r.diverged]  # a run that diverged before its first evaluation too
     if include:  # read before anything is written: `--out` may be one of them
         extra = included_records(include, {r.ident for r in recs})
         if collapse is not None:
@@ -377,7 +428,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
     md = table_markdown(name, parent, recs, collapse, axes)
     sweep_files: list[Path] = []
     if axes:
-        overview, sweep_files = write_sweep([r for r in recs if r.sweep], axes, out)
+        overview, sweep_files = write_sweep([r for r in recs if r.sweep and not r.diverged], axes, out)
         md += "\n" + overview
     (out / "table1.md").write_text(md + "\n")
     with open(out / "runs.csv", "w", newline="") as f:

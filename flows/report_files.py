@@ -98,7 +98,8 @@ def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
                             push_up=(np.array([e for e, _ in q], dtype=int), np.array([v for _, v in q])),
                             ref_return=_num(row, "ref_data_return", runs_path) if row.get("ref_data_return") else None,
                             extra=extra, sweep=sweep,
-                            source=row["source"] if row.get("source") not in (None, "", "store") else str(folder))
+                            source=row["source"] if row.get("source") not in (None, "", "store") else str(folder),
+                            error=(row.get("error") or "diverged") if row.get("status") == "diverged" else "")
             if not hist:  # a report from before evals.csv: its numbers, no curve
                 rec.summary = {k: row.get(k, "") for k in ("final", "best", "final_return", "best_return",
                                                            "evaluations", "dropped_after_collapse", "q_push_up_last")}

@@ -215,6 +215,26 @@ def test_report_writes_every_evaluation_and_includes_an_earlier_reports_runs(fir
     assert len(err) == 1 and "no runs.csv in" in err[0] and not (tmp_path / "e").exists()
 
 
+def test_report_lists_a_diverged_run_apart_from_the_mean(first_grid, smoke_cfg, tmp_path):
+    import csv
+
+    from flows.report import write_report
+
+    # b2 as in the first grid (its stages cached), then b1 with a Q bound so low that it diverges
+    grid(smoke_cfg, ["Hopper-v5"], ["b2"], [0], name="t-div", progress=False)
+    out = grid(load_config("smoke", overrides=("combo.max_abs_q=1e-9",)), ["Hopper-v5"], ["b1"], [0], name="t-div",
+               progress=False)
+    assert [r.variant for r in out.failed] == ["b1"] and "DivergenceError" in out.failed[0].error
+    md, _ = write_report("t-div", out_dir=str(tmp_path))
+    b1 = next(ln for ln in md.splitlines() if ln.startswith("| B1 "))
+    assert "| 0 + 1 diverged | — |" in b1 and "s0: ✗ diverged at epoch 1" in b1
+    b2 = next(ln for ln in md.splitlines() if ln.startswith("| B2 "))
+    assert "| 1 |" in b2 and "✗" not in b2
+    rows = {r["variant"]: r for r in csv.DictReader(open(tmp_path / "runs.csv"))}
+    assert rows["b1"]["status"] == "diverged" and "max_abs_q" in rows["b1"]["error"] and rows["b1"]["final"] == ""
+    assert rows["b2"]["status"] == "finished" and rows["b2"]["error"] == "" and float(rows["b2"]["final"]) == float(rows["b2"]["final"])
+
+
 def test_collapse_rule_cuts_at_the_first_sudden_drop():
     import numpy as np
 
