@@ -3,7 +3,7 @@
 # (finished stages are cache hits, an interrupted COMBO stage resumes from its checkpoint), so a
 # killed machine continues with `bash results/run_study.sh` again.
 #
-#   STUDY=~/combou-study bash results/run_study.sh [pushdown|grid|parity|candidates|crosscheck|baselines|sweeps|report|all]
+#   STUDY=~/combou-study bash results/run_study.sh [pushdown|grid|parity|candidates|stability|crosscheck|baselines|sweeps|report|all]
 #   (default all: every step, in that order)
 #
 # It runs from a snapshot of this checkout's HEAD ($STUDY/code-<commit>, one per commit, so steps run at
@@ -74,6 +74,14 @@ if [ "$what" = candidates ] || [ "$what" = all ]; then
     --set combo.sac.actor_hidden=[256,256] --set combo.sac.critic_hidden=[256,256] \
     --set combo.epochs=50 --set combo.eval_every=1 --set combo.checkpoint_every=1 --runner process --workers 1
 fi
+if [ "$what" = stability ] || [ "$what" = all ]; then
+  # Session 8: walker2d b1 seed 0 diverged at epoch 28 (its policy's entropy collapsed at epoch 21, then
+  # Q passed 1e6), and b2's Q was climbing past the data's return. The same runs with the reference
+  # COMBO's learning rates (OfflineRL-Kit: actor 1e-4, alpha 1e-4; the study profile keeps the defaults,
+  # 3e-4), to tell the profile's choice from the method.
+  combou grid --envs walker2d --variants b1 b2 --seeds 0 --profile study --name walker-reference-lr \
+    --set combo.sac.actor_lr=1e-4 --set combo.sac.alpha_lr=1e-4 --runner process --workers "$WORKERS"
+fi
 if [ "$what" = crosscheck ] || [ "$what" = all ]; then
   # BC on L (3 seeds) and d3rlpy 1.1.1's COMBO (b1, UDS; 2 seeds), same splits, same 100k steps.
   # crosscheck.py appends rows; a (method, env, variant, seed) that already has its row is skipped.
@@ -124,6 +132,7 @@ if [ "$what" = report ] || [ "$what" = all ]; then
   report study-pushdown-variant pushdown-variant || true  # once this store has that grid
   report study-bf16 bf16-parity || true  # once the parity step ran
   report study-candidates candidates || true
+  report walker-reference-lr walker-reference-lr || true
   report label-budget label-budget || true  # once the sweeps ran
   report u-quality u-quality || true
   [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
