@@ -214,7 +214,8 @@ def available_profiles() -> list[str]:
 
 def load_config(profile: str = "smoke", files: tuple[str, ...] = (), overrides: tuple[str, ...] = (),
                 sweep_ok: bool = False) -> PipelineConfig:
-    """Profile, then config files in order, then `--set` overrides; validated as a whole. A file's
+    """Profile, then config files in order, then `--set` overrides (a `--set` key applies to every env:
+    it replaces that key in `env_overrides`); validated as a whole. A file's
     `[sweep]` table is left to `pipeline.sweep` (a grid); elsewhere (`sweep_ok` false) it is an error."""
     ppath = PROFILES_DIR / f"{profile}.toml"
     if not ppath.exists():
@@ -233,6 +234,8 @@ def load_config(profile: str = "smoke", files: tuple[str, ...] = (), overrides: 
             raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. combo.cql_weight=1.0")
         k, v = item.split("=", 1)
         set_path(d, k.strip(), parse_value(v.strip()))
+        for over in (d.get("env_overrides") or {}).values():  # as a swept value: it wins over per-env settings
+            over.pop(k.strip(), None)
     cfg = _build(d)
     for env in cfg.env_overrides:
         cfg.for_env(env)  # validate every env's variant of the config now, not mid-grid

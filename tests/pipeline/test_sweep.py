@@ -74,6 +74,13 @@ def test_a_swept_value_wins_over_env_overrides():
     assert base.for_env("walker2d").combo.rollout.horizon == 1
 
 
+def test_a_set_value_wins_over_env_overrides_as_a_swept_one_does():
+    cfg = load_config("cpu", overrides=("combo.rollout.horizon=3",))
+    assert cfg.for_env("walker2d").combo.rollout.horizon == 3 and cfg.for_env("hopper").combo.rollout.horizon == 3
+    # a key the env does not override leaves its other per-env settings alone
+    assert load_config("cpu", overrides=("combo.cql_weight=1.0",)).for_env("walker2d").combo.rollout.horizon == 1
+
+
 def test_points_are_validated_as_a_whole_not_axis_by_axis():
     base = load_config("smoke")  # dynamics: 3 members, 2 elites
     ok = load_sweep(sweeps=("dynamics.ensemble_size=5",  "dynamics.elites=4")).points(base)
