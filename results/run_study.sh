@@ -76,11 +76,10 @@ if [ "$what" = candidates ] || [ "$what" = all ]; then
 fi
 if [ "$what" = stability ] || [ "$what" = all ]; then
   # Session 8: walker2d b1 seed 0 diverged at epoch 28 (its policy's entropy collapsed at epoch 21, then
-  # Q passed 1e6), and b2's Q was climbing past the data's return. The same runs with the reference
-  # COMBO's learning rates (OfflineRL-Kit: actor 1e-4, alpha 1e-4; the study profile keeps the defaults,
-  # 3e-4), to tell the profile's choice from the method.
-  combou grid --envs walker2d --variants b1 b2 --seeds 0 --profile study --name walker-reference-lr \
-    --set combo.sac.actor_lr=1e-4 --set combo.sac.alpha_lr=1e-4 --runner process --workers "$WORKERS"
+  # Q passed 1e6). Walker2d's rollouts are 1 step long (OfflineRL-Kit's setting), so the model's next
+  # states are never a batch state, and never pushed down. The same run with Hopper's 5 steps.
+  combou grid --envs walker2d --variants b1 --seeds 0 --profile study --name walker-horizon5 \
+    --set combo.rollout.horizon=5 --runner process --workers 1
 fi
 if [ "$what" = crosscheck ] || [ "$what" = all ]; then
   # BC on L (3 seeds) and d3rlpy 1.1.1's COMBO (b1, UDS; 2 seeds), same splits, same 100k steps.
@@ -132,7 +131,7 @@ if [ "$what" = report ] || [ "$what" = all ]; then
   report study-pushdown-variant pushdown-variant || true  # once this store has that grid
   report study-bf16 bf16-parity || true  # once the parity step ran
   report study-candidates candidates || true
-  report walker-reference-lr walker-reference-lr || true
+  report walker-horizon5 walker-horizon5 || true
   report label-budget label-budget || true  # once the sweeps ran
   report u-quality u-quality || true
   [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
