@@ -75,11 +75,13 @@ if [ "$what" = candidates ] || [ "$what" = all ]; then
     --set combo.epochs=50 --set combo.eval_every=1 --set combo.checkpoint_every=1 --runner process --workers 1
 fi
 if [ "$what" = stability ] || [ "$what" = all ]; then
-  # Session 8: walker2d b1 seed 0 diverged at epoch 28 (its policy's entropy collapsed at epoch 21, then
-  # Q passed 1e6). Walker2d's rollouts are 1 step long (OfflineRL-Kit's setting), so the model's next
-  # states are never a batch state, and never pushed down. The same run with Hopper's 5 steps.
-  combou grid --envs walker2d --variants b1 --seeds 0 --profile study --name walker-horizon5 \
-    --set combo.rollout.horizon=5 --runner process --workers 1
+  # Walker2d's rollout length. Until session 8 the study profile had OfflineRL-Kit's 1 step on
+  # Walker2d; with it, b1 seed 0 diverged at epoch 28 (its policy's entropy collapsed at epoch 21, then
+  # Q passed 1e6). The same run with 5 steps was first run as `--name walker-horizon5 --set
+  # combo.rollout.horizon=5` (the main grid's walker2d b1 seed 0 now: the same key) and held Q at ~185,
+  # so the profile now rolls out 5 steps on both envs. This is the 1-step arm, kept for the comparison.
+  combou grid --envs walker2d --variants b1 b2 v1 --seeds 0 --profile study --name walker-horizon1 \
+    --set 'env_overrides={"walker2d": {"combo.rollout.horizon": 1}}' --runner process --workers "$WORKERS"
 fi
 if [ "$what" = crosscheck ] || [ "$what" = all ]; then
   # BC on L (3 seeds) and d3rlpy 1.1.1's COMBO (b1, UDS; 2 seeds), same splits, same 100k steps.
@@ -131,7 +133,7 @@ if [ "$what" = report ] || [ "$what" = all ]; then
   report study-pushdown-variant pushdown-variant || true  # once this store has that grid
   report study-bf16 bf16-parity || true  # once the parity step ran
   report study-candidates candidates || true
-  report walker-horizon5 walker-horizon5 || true
+  report walker-horizon1 walker-horizon1 || true
   report label-budget label-budget || true  # once the sweeps ran
   report u-quality u-quality || true
   [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
