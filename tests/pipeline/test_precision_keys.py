@@ -12,7 +12,10 @@ from pipeline.stages import TRAINING_STAGES, plan_run
 from pipeline.store import ArtifactStore
 
 # Keys of artifacts a store made before the setting existed holds (the study profile's, computed with
-# the code of commit 26c3d56): a change that moved them would recompute a whole study.
+# the code of commit 26c3d56): a change that moved them would recompute a whole study. The profile
+# then rolled out 1 step on Walker2d (5 since session 8: other walker2d COMBO keys, on purpose), so
+# the walker2d key is checked with that setting given explicitly.
+STUDY_THEN = ('env_overrides={"walker2d": {"combo.rollout.horizon": 1}}',)
 STUDY_KEYS = {("hopper", "b1", 0, "train_dynamics"): "cc2e21582abfa2576b3d",
               ("hopper", "b1", 0, "train_reward"): "16031ae6c781f0873faf",
               ("hopper", "b1", 0, "train_combo"): "14db9ce6e9f29e085c9c",
@@ -20,8 +23,8 @@ STUDY_KEYS = {("hopper", "b1", 0, "train_dynamics"): "cc2e21582abfa2576b3d",
               ("walker2d", "v3", 1, "train_combo"): "ecba809d95f4e172e4af"}
 
 
-def _keys(tmp_path, setting: str, profile: str = "study") -> dict:
-    cfg = load_config(profile, overrides=(f"run.matmul_precision={setting}",))
+def _keys(tmp_path, setting: str, profile: str = "study", overrides: tuple[str, ...] = ()) -> dict:
+    cfg = load_config(profile, overrides=(f"run.matmul_precision={setting}", *overrides))
     store = ArtifactStore(tmp_path)
     return {(e, v, s, stage): c.key for e in ("hopper", "walker2d") for v in ("b1", "v3") for s in (0, 1)
             for stage, c in plan_run(cfg, e, VARIANTS[v], s, store).items()}
@@ -31,7 +34,7 @@ def _keys(tmp_path, setting: str, profile: str = "study") -> dict:
 @pytest.mark.parametrize("setting", ["highest", "auto"])
 def test_fp32_and_auto_keep_the_keys_of_existing_artifacts(setting, amx, tmp_path, monkeypatch):
     monkeypatch.setattr(precision, "amx_supported", lambda: amx)
-    keys = _keys(tmp_path, setting)
+    keys = _keys(tmp_path, setting, overrides=STUDY_THEN)
     for k, key in STUDY_KEYS.items():
         assert keys[k] == key, k
 
