@@ -168,6 +168,14 @@ def set_path(d: dict, dotted: str, value: Any, flag: str = "--set") -> None:
     cur[keys[-1]] = value
 
 
+def set_for_every_env(d: dict, dotted: str, value: Any, flag: str = "--set") -> None:
+    """`set_path`, and the key dropped from every env's `env_overrides`: a value given on the command
+    line (`--set`, `--sweep`) applies to every env, winning over the profile's per-env settings."""
+    set_path(d, dotted, value, flag)
+    for over in (d.get("env_overrides") or {}).values():
+        over.pop(dotted, None)
+
+
 def parse_value(text: str) -> Any:
     """'1.0' -> 1.0, 'true' -> True, '[1, 2]' -> [1, 2], 'null' -> None, anything else a string."""
     try:
@@ -233,9 +241,7 @@ def load_config(profile: str = "smoke", files: tuple[str, ...] = (), overrides: 
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. combo.cql_weight=1.0")
         k, v = item.split("=", 1)
-        set_path(d, k.strip(), parse_value(v.strip()))
-        for over in (d.get("env_overrides") or {}).values():  # as a swept value: it wins over per-env settings
-            over.pop(k.strip(), None)
+        set_for_every_env(d, k.strip(), parse_value(v.strip()))
     cfg = _build(d)
     for env in cfg.env_overrides:
         cfg.for_env(env)  # validate every env's variant of the config now, not mid-grid

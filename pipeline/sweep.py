@@ -24,7 +24,7 @@ from typing import Any, Optional
 
 from combou_core.config import ConfigBase, ConfigError
 
-from .config import PipelineConfig, _build, _read_file, parse_value, set_path
+from .config import PipelineConfig, _build, _read_file, parse_value, set_for_every_env
 
 NOT_IN_KEYS = ("run.device", "run.threads")
 """Settings that change speed, not the experiment: in no artifact key, so their points would be the same runs."""
@@ -176,9 +176,7 @@ def _describe(values) -> str:
 def _point_config(base: PipelineConfig, values: tuple[tuple[str, Any], ...]) -> PipelineConfig:
     d = base.to_dict()
     for key, v in values:
-        set_path(d, key, v, flag="--sweep")
-        for over in d["env_overrides"].values():  # the swept value wins over per-env settings
-            over.pop(key, None)
+        set_for_every_env(d, key, v, flag="--sweep")
     try:
         cfg = _build(d)
         for env in cfg.env_overrides:
