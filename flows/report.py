@@ -58,7 +58,7 @@ from combou_core.variants import VARIANTS
 from pipeline.store import combou_home
 
 from .report_files import included_records, write_evals
-from .sweep_report import axes_of, write_sweep
+from .sweep_report import axes_of, variant_order, write_sweep
 from .sweep_report import points as sweep_points
 from .tracking import Tracker, tracking_uri
 
@@ -183,7 +183,12 @@ class RunRecord:
     @property
     def point(self) -> str:
         """'data.n_labeled=1000' ('' without a sweep)."""
-        return ", ".join(f"{k}={v}" for k, v in self.sweep.items())
+        return point_label(self.sweep)
+
+
+def point_label(sweep: dict) -> str:
+    """A sweep point as the report names it: 'data.n_labeled=1000, ...' ('' without a sweep)."""
+    return ", ".join(f"{k}={v}" for k, v in sweep.items())
 
 
 def smooth(y: np.ndarray, weight: float = 0.6) -> np.ndarray:
@@ -258,7 +263,7 @@ def _history(tr: Tracker, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray
     return np.array([m.step for m in hist]), np.array([m.value for m in hist], dtype=float)
 
 
-def records(tr: Tracker, children, collapse: Optional[CollapseRule] = None) -> list[RunRecord]:
+def records(tr: Tracker, children) -> list[RunRecord]:
     out = []
     for r in children:
         env, variant, seed = r.data.tags.get("env"), r.data.tags.get("variant"), r.data.tags.get("seed")
@@ -277,14 +282,12 @@ def records(tr: Tracker, children, collapse: Optional[CollapseRule] = None) -> l
         rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, push_up=push_up,
                         ref_return=float(ref[-1]) if len(ref) else None, extra=extra, sweep=dict(_sweep_tags(r)),
                         error=r.data.tags.get("combou.error", "") if _diverged(r) else "")
-        if collapse is not None and env in collapse.envs:
-            rec.keep = collapse.cut(scores)
         out.append(rec)
     return sorted(out, key=_order)
 
 
 def _order(r: RunRecord) -> tuple:
-    return (r.env, list(VARIANTS).index(r.variant) if r.variant in VARIANTS else 99, r.point, r.seed)
+    return (r.env, variant_order(r.variant), r.point, r.seed)
 
 
 def _paper_cell(p) -> str:
@@ -321,7 +324,7 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
         lines += [f"## {e}" + (f": {point}" if point else ""), "",
                   "| method | seeds | final | final IQM [95% CI] | best | paper | final per seed |",
                   "|---|---|---|---|---|---|---|"]
-        for v in sorted(by_v, key=lambda v: list(VARIANTS).index(v) if v in VARIANTS else 99):
+        for v in sorted(by_v, key=variant_order):
             rs = by_v[v]
             done = [r for r in rs if not r.diverged]
             n_div = len(rs) - len(done)
@@ -364,7 +367,7 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: t
     rank = {p: i for i, p in enumerate(point_order)}
     tops: list[float] = []  # the highest point of each finished run's line
     groups = sorted({(r.variant, r.point) for r in recs if r.env == env and r.variant in VARIANTS},
-                    key=lambda g: (list(VARIANTS).index(g[0]), rank.get(g[1], len(rank)), g[1]))
+                    key=lambda g: (variant_order(g[0]), rank.get(g[1], len(rank)), g[1]))
     for v, point in groups:
         rs = [r for r in recs if r.env == env and r.variant == v and r.point == point]
         what = f"{v.upper()} {VARIANTS[v].description}" + (f", {point}" if point else "")
@@ -411,15 +414,13 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: t
 def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run_id: Optional[str] = None,
                  collapse: Optional[CollapseRule] = None, include: Sequence[str] = ()):
     tr, parent, children = collect(name, parent_run_id)
-    recs = records(tr, children, collapse)
-    recs = [r for r in recs if len(r.scores) or r.diverged]  # a run that diverged before its first evaluation too
+    recs = [r for r in records(tr, children) if len(r.scores) or r.diverged]  # diverged before a first evaluation too
     if include:  # read before anything is written: `--out` may be one of them
-        extra = included_records(include, {r.ident for r in recs})
-        if collapse is not None:
-            for r in extra:
-                if r.env in collapse.envs and not r.summary:
-                    r.keep = collapse.cut(r.scores)
-        recs = sorted(recs + extra, key=_order)
+        recs = sorted(recs + included_records(include, {r.ident for r in recs}), key=_order)
+    if collapse is not None:  # every run with its evaluations, the store's and the included ones
+        for r in recs:
+            if r.env in collapse.envs and not r.summary:
+                r.keep = collapse.cut(r.scores)
     if not recs:
         raise CombouError(f"grid {parent} in {name!r} has no finished runs with evaluations to report")
     out = Path(out_dir) if out_dir else combou_home() / "reports" / name

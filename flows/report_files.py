@@ -61,7 +61,7 @@ def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
     """RunRecords for the runs of each report folder in `dirs` whose (env, variant, seed, sweep point)
     is not in `have` (nor in an earlier folder), each marked with the folder it came from (or, for a
     run that folder had itself included, the folder it first came from)."""
-    from .report import RunRecord
+    from .report import RunRecord, point_label
 
     out, seen = [], set(have)
     for d in dirs:
@@ -84,7 +84,7 @@ def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
             if ident in seen:
                 continue
             seen.add(ident)
-            point = ", ".join(f"{k}={v}" for k, v in sweep.items())  # RunRecord.point
+            point = point_label(sweep)
             hist = sorted(evals.get((row["env"], row["variant"], row["seed"], point, row["mlflow_run_id"]), []),
                           key=lambda e: int(e["epoch"]))
             epochs = np.array([int(e["epoch"]) for e in hist], dtype=int)

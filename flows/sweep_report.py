@@ -25,7 +25,8 @@ Axes = list[tuple[str, list[str]]]
 CSV_FIELDS = ("env", "point", "variant", "seeds", "final_mean", "final_std", "best_mean", "best_std")
 
 
-def _variant_order(v: str) -> int:
+def variant_order(v: str) -> int:
+    """The variant table's order (paper variants, then baselines); unknown names last."""
     return list(VARIANTS).index(v) if v in VARIANTS else 99
 
 
@@ -69,7 +70,7 @@ def _stats(rs) -> tuple[float, float, float, float]:
 
 def overview_markdown(recs, axes: Axes) -> str:
     """Per env: every sweep point's final score by variant (mean ± std over seeds, seeds in brackets)."""
-    variants = sorted({r.variant for r in recs}, key=_variant_order)
+    variants = sorted({r.variant for r in recs}, key=variant_order)
     described = "; ".join(f"`{k}` = " + ", ".join(v) for k, v in axes)
     lines = ["## Sweep: final score at every point", "",
              f"Axes: {described}. Final normalized score, mean ± std over seeds (seeds in brackets).", ""]
@@ -101,7 +102,7 @@ def sweep_figure(recs, env: str, key: str, axes: Axes):
     x_of = {v: (num[i] if num is not None else float(i)) for i, v in enumerate(values)}
     fig, ax = plt.subplots(figsize=(7, 4.5))
     mine = [r for r in recs if r.env == env and key in r.sweep]
-    for variant in sorted({r.variant for r in mine}, key=_variant_order):
+    for variant in sorted({r.variant for r in mine}, key=variant_order):
         rv = [r for r in mine if r.variant == variant]
         for rest in sorted({tuple(r.sweep.get(k, "") for k in others) for r in rv}):
             xs, means, stds, ns = [], [], [], []
@@ -145,7 +146,7 @@ def write_sweep(recs, axes: Axes, out: Path) -> tuple[str, list[Path]]:
             w = csv.DictWriter(f, fieldnames=CSV_FIELDS + tuple(f"sweep.{k}" for k, _ in axes))
             w.writeheader()
             for p in points(er, axes):
-                for v in sorted({r.variant for r in er}, key=_variant_order):
+                for v in sorted({r.variant for r in er}, key=variant_order):
                     rs = [r for r in er if r.point == p and r.variant == v]
                     if rs:
                         fm, fs, bm, bs = _stats(rs)
