@@ -297,6 +297,9 @@ def _paper_cell(p) -> str:
 
 
 def _mean_std(vals: list[float]) -> str:
+    """mean ± std over seeds; one seed's value alone (a std of 0.0 would read as a measured spread)."""
+    if len(vals) == 1:
+        return f"{vals[0]:.1f}"
     return f"{np.mean(vals):.1f} ± {np.std(vals):.1f}" if vals else "—"
 
 
@@ -311,7 +314,7 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
              f"**final** = mean normalized score of a run's last {'/'.join(map(str, windows))} evaluations, "
              "**best** = its best single evaluation; mean ± std over seeds (population std), "
              "**IQM** = interquartile mean of the final scores with its 95% stratified-bootstrap interval "
-             "(rliable, 2000 resamples). paper = the paper's Table 1 (final, mean ± std), or a number it quotes "
+             "(rliable, 2000 resamples; — for a single seed). paper = the paper's Table 1 (final, mean ± std), or a number it quotes "
              "(marked *, with its source below the table). Every run is in `runs.csv`.", "",
              f"**{collapse.describe()}.**" if collapse else "No evaluations were dropped (the collapse rule is off).", ""]
     groups = [(e, p) for e in envs for p in (sweep_points([r for r in recs if r.env == e], axes) if axes else [""])]
@@ -336,7 +339,8 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
                                  + (f" (cut at eval {r.keep + 1})" if r.keep < len(r.scores) else "") for r in rs)
             lines.append(f"| {v.upper()} {desc} | {len(done)}" + (f" + {n_div} diverged" if n_div else "")
                          + f" | {_mean_std([r.final for r in done])} | "
-                         f"{f'{i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}]' if i else '—'} | {_mean_std([r.best for r in done])} | "
+                         f"{f'{i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}]' if i and len(done) > 1 else '—'} | "
+                         f"{_mean_std([r.best for r in done])} | "
                          f"{_paper_cell(p)} | {per_seed} |")
         notes = [f"\\* {note}." for (pe, pv), note in PAPER_NOTES.items() if pe == e and pv in by_v]
         if any(r.diverged for rs in by_v.values() for r in rs):

@@ -123,6 +123,9 @@ def test_report_writes_table_runs_csv_and_pngs(first_grid, home, tmp_path):
 
     md, pngs = write_report("t-grid", out_dir=str(tmp_path / "r"))
     assert "| B1 COMBO on L only | 1 |" in md and "39.9 ± 16.7" in md and "final IQM [95% CI]" in md
+    b1_row = next(ln for ln in md.splitlines() if ln.startswith("| B1 "))
+    final, iqm, best = [c.strip() for c in b1_row.split("|")[3:6]]
+    assert float(final) <= float(best) and iqm == "—"  # one seed: its value, no "± 0.0", no interval
     assert "No evaluations were dropped" in md
     assert {p.name for p in pngs} == {"curves_hopper.png", "q_hopper.png"}
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
