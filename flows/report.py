@@ -6,7 +6,10 @@ COMBOU_HOME/reports/<name>/ (or `--out`), all logged to the grid's parent run:
 - `table1.md`: per env and variant, the final score (mean of the last `run.final_window` evaluations),
   the best evaluation, both as mean ± std over seeds, the interquartile mean of the final scores with
   a 95% stratified-bootstrap interval (rliable), and the paper's Table 1 beside them;
-- `runs.csv`: one row per run (final, best, returns, COMBO wall time, artifact keys, MLflow run id);
+- `runs.csv`: one row per run (final, best, returns, COMBO wall time, artifact keys, MLflow run id, and
+  the sha256 of its policy and of its L and U files where this machine's artifact store has them: two
+  runs with the same keys, made on other machines or by other code, are bit-identical exactly when
+  these agree);
 - `evals.csv`: every evaluation of every run (epoch, score, return, q/push_up), the curves' numbers;
 - `curves_<env>.png`: eval/normalized_score against epoch per variant (smoothed, ± std over seeds);
 - `q_<env>.png`: q/push_up per variant against ref/data_return (the labeled data's discounted
@@ -55,7 +58,7 @@ import numpy as np
 from combou_core.errors import CombouError
 from combou_core.evaluation import final_and_best
 from combou_core.variants import VARIANTS
-from pipeline.store import combou_home
+from pipeline.store import ArtifactStore, combou_home
 
 from .report_files import included_records, write_evals
 from .sweep_report import axes_of, variant_order, write_sweep
@@ -78,7 +81,9 @@ PAPER_NOTES = {("hopper", "cql_uds"): "CQL+UDS, quoted by the paper from Yu et a
 RUNS_CSV_FIELDS = ("env", "variant", "seed", "final", "best", "final_return", "best_return", "evaluations",
                    "dropped_after_collapse", "final_window", "combo_seconds", "q_push_up_last",
                    "ref_data_return", "mlflow_run_id", "artifact_train_combo", "artifact_train_dynamics",
-                   "artifact_train_reward", "artifact_train_bc", "source", "status", "error")
+                   "artifact_train_reward", "artifact_train_bc", "sha256_policy", "sha256_L", "sha256_U",
+                   "source", "status", "error")
+CONTENT_FIELDS = ("sha256_policy", "sha256_L", "sha256_U")
 
 
 @dataclass(frozen=True)
@@ -263,7 +268,25 @@ def _history(tr: Tracker, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray
     return np.array([m.step for m in hist]), np.array([m.value for m in hist], dtype=float)
 
 
+def content_hashes(store: ArtifactStore, policy_stage: str, policy_key: str) -> dict[str, str]:
+    """The first 16 hex digits of the sha256 of a run's policy.pt and of the L.h5 and U.h5 it was trained
+    from, read from the manifests in `store` (blank where the store lacks the artifact). Keys hash
+    configs; these say whether two runs of one key also computed the same numbers."""
+    out = dict.fromkeys(CONTENT_FIELDS, "")
+    pol = store.get(policy_stage, policy_key, verify=False) if policy_key else None
+    if pol is None:
+        return out
+    out["sha256_policy"] = pol.manifest["files"].get("policy.pt", {}).get("sha256", "")[:16]
+    split_key = pol.manifest.get("inputs", {}).get("split")
+    split = store.get("split", split_key, verify=False) if split_key else None
+    for name in ("L", "U"):
+        if split is not None:
+            out[f"sha256_{name}"] = split.manifest["files"].get(f"{name}.h5", {}).get("sha256", "")[:16]
+    return out
+
+
 def records(tr: Tracker, children) -> list[RunRecord]:
+    store = ArtifactStore()
     out = []
     for r in children:
         env, variant, seed = r.data.tags.get("env"), r.data.tags.get("variant"), r.data.tags.get("seed")
@@ -279,6 +302,8 @@ def records(tr: Tracker, children) -> list[RunRecord]:
         extra = {"combo_seconds": round(float(epoch_s.sum() + eval_s.sum()), 1),
                  **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "")
                     for s in ("train_combo", "train_dynamics", "train_reward", "train_bc")}}
+        policy_stage = "train_bc" if extra["artifact_train_bc"] else "train_combo"
+        extra.update(content_hashes(store, policy_stage, extra[f"artifact_{policy_stage}"]))
         rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, push_up=push_up,
                         ref_return=float(ref[-1]) if len(ref) else None, extra=extra, sweep=dict(_sweep_tags(r)),
                         error=r.data.tags.get("combou.error", "") if _diverged(r) else "")

@@ -90,7 +90,8 @@ def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
             epochs = np.array([int(e["epoch"]) for e in hist], dtype=int)
             q = [(int(e["epoch"]), _num(e, "q_push_up", folder / "evals.csv")) for e in hist if e["q_push_up"] != ""]
             extra = {k: row.get(k, "") for k in ("combo_seconds", "artifact_train_combo", "artifact_train_dynamics",
-                                                 "artifact_train_reward", "artifact_train_bc")}
+                                                 "artifact_train_reward", "artifact_train_bc", "sha256_policy",
+                                                 "sha256_L", "sha256_U")}
             window = int(_num(row, "final_window", runs_path)) if row.get("final_window") else 10
             rec = RunRecord(row["env"], row["variant"], seed, row["mlflow_run_id"], epochs,
                             np.array([_num(e, "normalized_score", folder / "evals.csv") for e in hist]),

@@ -11,6 +11,7 @@ from flows.cli import main
 from flows.flows import grid
 from flows.tracking import Tracker
 from pipeline.config import load_config
+from pipeline.store import ArtifactStore, file_digest
 
 VARIANTS = ["b1", "b2", "v1", "v2", "v3"]
 
@@ -140,6 +141,13 @@ def test_report_writes_table_runs_csv_and_pngs(first_grid, home, tmp_path):
         assert float(row["best"]) == pytest.approx(m["best/normalized_score"], abs=1e-3)
         assert row["artifact_train_combo"] and float(row["combo_seconds"]) > 0
         assert float(row["ref_data_return"]) > 0  # L is expert data: its discounted return is positive
+        # the content hashes are the files' own: the policy's, and L's and U's of the split it came from
+        policy = ArtifactStore().get("train_combo", row["artifact_train_combo"])
+        split = ArtifactStore().get("split", policy.manifest["inputs"]["split"])
+        assert row["sha256_policy"] == file_digest(policy.file("policy.pt"))[:16]
+        assert (row["sha256_L"], row["sha256_U"]) == (file_digest(split.file("L.h5"))[:16],
+                                                      file_digest(split.file("U.h5"))[:16])
+    assert len({r["sha256_policy"] for r in rows}) == len(rows) and len({r["sha256_U"] for r in rows}) == 1
     parent = max((r for r in runs if r.data.tags.get("combou.role") == "grid"), key=lambda r: r.info.start_time)
     assert {a.path for a in tr.client.list_artifacts(parent.info.run_id, "report")} >= {"report/table1.md",
                                                                                        "report/runs.csv"}
