@@ -14,7 +14,8 @@ GRID_ENVS=walker2d GRID_SEEDS=0 WORKERS=2 run grid
 ( GRID_ENVS=hopper GRID_VARIANTS=b1 GRID_SEEDS=1 run grid  # resumes from epoch 20
   PAR_SEEDS=1 run parity
   run candidates
-  CROSS_ENVS=hopper run crosscheck  # d3rlpy's hopper seed 1 (b1, UDS): the cross-check's second seed
+  CROSS_ENVS=hopper CROSS_VARIANTS=b1 run crosscheck  # d3rlpy's hopper b1 seed 1, the cross-check's
+  # second seed (~65 min; a d3rlpy run does not resume, and UDS's would not have ended in the session)
   GRID_ENVS=walker2d GRID_SEEDS=1 GRID_VARIANTS="b1 b2" run grid ) &
 GRID_ENVS=hopper GRID_VARIANTS=b1 GRID_SEEDS="0 2" run grid
 PAR_SEEDS=2 run parity
@@ -27,5 +28,5 @@ GRID_ENVS=walker2d GRID_SEEDS=2 run grid
 GRID_ENVS=hopper GRID_SEEDS="0 1 2" run grid
 BASE_VARIANTS="cql_uds cds_uds" run baselines
 run sweeps
-CROSS_ENVS=walker2d run crosscheck
+run crosscheck  # the rest: d3rlpy's hopper UDS seed 1 and walker2d
 run report

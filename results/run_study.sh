@@ -96,7 +96,7 @@ if [ "$what" = crosscheck ] || [ "$what" = all ]; then
         --make-split --out "$STUDY/crosscheck.csv"
     done
     for seed in 0 1; do
-      for v in b1 uds; do
+      for v in ${CROSS_VARIANTS:-b1 uds}; do  # a d3rlpy run does not resume: pick what fits the time left
         have d3rlpy_combo $env $v $seed || nice -n 10 "$PY" bench/crosscheck.py d3rlpy --env $env --seeds $seed \
           --variants $v --steps 100000 --out "$STUDY/crosscheck.csv"
       done
