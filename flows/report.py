@@ -279,8 +279,8 @@ def content_hashes(store: ArtifactStore, policy_stage: str, policy_key: str) -> 
     out["sha256_policy"] = pol.manifest["files"].get("policy.pt", {}).get("sha256", "")[:16]
     split_key = pol.manifest.get("inputs", {}).get("split")
     split = store.get("split", split_key, verify=False) if split_key else None
-    for name in ("L", "U"):
-        if split is not None:
+    if split is not None:
+        for name in ("L", "U"):
             out[f"sha256_{name}"] = split.manifest["files"].get(f"{name}.h5", {}).get("sha256", "")[:16]
     return out
 
@@ -339,8 +339,8 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
              f"**final** = mean normalized score of a run's last {'/'.join(map(str, windows))} evaluations, "
              "**best** = its best single evaluation; mean ± std over seeds (population std), "
              "**IQM** = interquartile mean of the final scores with its 95% stratified-bootstrap interval "
-             "(rliable, 2000 resamples; — for a single seed). paper = the paper's Table 1 (final, mean ± std), or a number it quotes "
-             "(marked *, with its source below the table). Every run is in `runs.csv`.", "",
+             "(rliable, 2000 resamples; — for a single seed). paper = the paper's Table 1 (final, mean ± std), "
+             "or a number it quotes (marked *, with its source below the table). Every run is in `runs.csv`.", "",
              f"**{collapse.describe()}.**" if collapse else "No evaluations were dropped (the collapse rule is off).", ""]
     groups = [(e, p) for e in envs for p in (sweep_points([r for r in recs if r.env == e], axes) if axes else [""])]
     for e, point in groups:

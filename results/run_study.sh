@@ -90,7 +90,7 @@ if [ "$what" = crosscheck ] || [ "$what" = all ]; then
   [ -f "$STUDY/crosscheck.csv" ] || cp results/crosscheck.csv "$STUDY/crosscheck.csv"
   have() { grep -q "^$1,$2,$3,$4," "$STUDY/crosscheck.csv" 2>/dev/null; }
   bash "$ROOT/bench/setup_d3rlpy.sh"
-  for env in ${CROSS_ENVS:-hopper walker2d}; do  # CROSS_ENVS picks envs (session 9: hopper's seed 1 first)
+  for env in ${CROSS_ENVS:-hopper walker2d}; do  # CROSS_ENVS / CROSS_VARIANTS pick a part of it
     for seed in 0 1 2; do
       have bc_mse $env L $seed || nice -n 10 "$PY" bench/crosscheck.py bc --env $env --seeds $seed --steps 100000 \
         --make-split --out "$STUDY/crosscheck.csv"
