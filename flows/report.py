@@ -84,6 +84,9 @@ RUNS_CSV_FIELDS = ("env", "variant", "seed", "final", "best", "final_return", "b
                    "artifact_train_reward", "artifact_train_bc", "sha256_policy", "sha256_L", "sha256_U",
                    "source", "status", "error")
 CONTENT_FIELDS = ("sha256_policy", "sha256_L", "sha256_U")
+ARTIFACT_STAGES = ("train_combo", "train_dynamics", "train_reward", "train_bc")  # tagged `artifact.<stage>`
+# RunRecord.extra: the runs.csv columns a run carries as they are (the store's, or an included report's)
+EXTRA_FIELDS = ("combo_seconds", *(f"artifact_{s}" for s in ARTIFACT_STAGES), *CONTENT_FIELDS)
 
 
 @dataclass(frozen=True)
@@ -300,8 +303,7 @@ def records(tr: Tracker, children) -> list[RunRecord]:
         _, ref = _history(tr, r.info.run_id, "ref/data_return")
         window = int(float(r.data.params.get("run.final_window", 10)))
         extra = {"combo_seconds": round(float(epoch_s.sum() + eval_s.sum()), 1),
-                 **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "")
-                    for s in ("train_combo", "train_dynamics", "train_reward", "train_bc")}}
+                 **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "") for s in ARTIFACT_STAGES}}
         policy_stage = "train_bc" if extra["artifact_train_bc"] else "train_combo"
         extra.update(content_hashes(store, policy_stage, extra[f"artifact_{policy_stage}"]))
         rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, push_up=push_up,

@@ -61,7 +61,7 @@ def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
     """RunRecords for the runs of each report folder in `dirs` whose (env, variant, seed, sweep point)
     is not in `have` (nor in an earlier folder), each marked with the folder it came from (or, for a
     run that folder had itself included, the folder it first came from)."""
-    from .report import RunRecord, point_label
+    from .report import EXTRA_FIELDS, RunRecord, point_label
 
     out, seen = [], set(have)
     for d in dirs:
@@ -89,9 +89,7 @@ def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
                           key=lambda e: int(e["epoch"]))
             epochs = np.array([int(e["epoch"]) for e in hist], dtype=int)
             q = [(int(e["epoch"]), _num(e, "q_push_up", folder / "evals.csv")) for e in hist if e["q_push_up"] != ""]
-            extra = {k: row.get(k, "") for k in ("combo_seconds", "artifact_train_combo", "artifact_train_dynamics",
-                                                 "artifact_train_reward", "artifact_train_bc", "sha256_policy",
-                                                 "sha256_L", "sha256_U")}
+            extra = {k: row.get(k, "") for k in EXTRA_FIELDS}
             window = int(_num(row, "final_window", runs_path)) if row.get("final_window") else 10
             rec = RunRecord(row["env"], row["variant"], seed, row["mlflow_run_id"], epochs,
                             np.array([_num(e, "normalized_score", folder / "evals.csv") for e in hist]),
