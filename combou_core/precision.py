@@ -54,6 +54,21 @@ def check_setting(value: object, where: str = "matmul_precision") -> str:
     return str(value)
 
 
+def cpu_model() -> str:
+    """The CPU's model name as /proc/cpuinfo gives it ("AMD EPYC", "Intel(R) Xeon(R) Processor"):
+    recorded with every artifact, since the same key gives other numbers on another CPU's kernels."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
+
+
 def amx_supported() -> bool:
     """Whether this CPU has AMX tiles (Intel Sapphire Rapids and later)."""
     probe = getattr(torch.cpu, "_is_amx_tile_supported", None)

@@ -82,11 +82,11 @@ RUNS_CSV_FIELDS = ("env", "variant", "seed", "final", "best", "final_return", "b
                    "dropped_after_collapse", "final_window", "combo_seconds", "q_push_up_last",
                    "ref_data_return", "mlflow_run_id", "artifact_train_combo", "artifact_train_dynamics",
                    "artifact_train_reward", "artifact_train_bc", "sha256_policy", "sha256_L", "sha256_U",
-                   "source", "status", "error")
+                   "cpu", "source", "status", "error")
 CONTENT_FIELDS = ("sha256_policy", "sha256_L", "sha256_U")
 ARTIFACT_STAGES = ("train_combo", "train_dynamics", "train_reward", "train_bc")  # tagged `artifact.<stage>`
 # RunRecord.extra: the runs.csv columns a run carries as they are (the store's, or an included report's)
-EXTRA_FIELDS = ("combo_seconds", *(f"artifact_{s}" for s in ARTIFACT_STAGES), *CONTENT_FIELDS)
+EXTRA_FIELDS = ("combo_seconds", *(f"artifact_{s}" for s in ARTIFACT_STAGES), *CONTENT_FIELDS, "cpu")
 
 
 @dataclass(frozen=True)
@@ -303,7 +303,8 @@ def records(tr: Tracker, children) -> list[RunRecord]:
         _, ref = _history(tr, r.info.run_id, "ref/data_return")
         window = int(float(r.data.params.get("run.final_window", 10)))
         extra = {"combo_seconds": round(float(epoch_s.sum() + eval_s.sum()), 1),
-                 **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "") for s in ARTIFACT_STAGES}}
+                 **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "") for s in ARTIFACT_STAGES},
+                 "cpu": r.data.tags.get("cpu", "")}
         policy_stage = "train_bc" if extra["artifact_train_bc"] else "train_combo"
         extra.update(content_hashes(store, policy_stage, extra[f"artifact_{policy_stage}"]))
         rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, push_up=push_up,

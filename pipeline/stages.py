@@ -589,7 +589,7 @@ def _versions() -> dict:
     import combou_core
 
     return {"combou": combou_core.__version__, "torch": torch.__version__, "numpy": np.__version__,
-            "gymnasium": gymnasium.__version__, "pid": os.getpid()}
+            "gymnasium": gymnasium.__version__, "pid": os.getpid(), "cpu": precision.cpu_model()}
 
 
 def run_plan(calls: list[StageCall], ctx: StageContext, force_keys: frozenset[str] = frozenset()) -> list[StageResult]:

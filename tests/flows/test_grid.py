@@ -6,6 +6,7 @@ import time
 
 import pytest
 
+from combou_core import precision
 from combou_core.errors import CombouError
 from flows.cli import main
 from flows.flows import grid
@@ -147,6 +148,8 @@ def test_report_writes_table_runs_csv_and_pngs(first_grid, home, tmp_path):
         assert row["sha256_policy"] == file_digest(policy.file("policy.pt"))[:16]
         assert (row["sha256_L"], row["sha256_U"]) == (file_digest(split.file("L.h5"))[:16],
                                                       file_digest(split.file("U.h5"))[:16])
+        # the machine that trained it, from the policy's manifest to the run's tag and the report's column
+        assert row["cpu"] == policy.manifest["versions"]["cpu"] == precision.cpu_model() != ""
     assert len({r["sha256_policy"] for r in rows}) == len(rows) and len({r["sha256_U"] for r in rows}) == 1
     parent = max((r for r in runs if r.data.tags.get("combou.role") == "grid"), key=lambda r: r.info.start_time)
     assert {a.path for a in tr.client.list_artifacts(parent.info.run_id, "report")} >= {"report/table1.md",
