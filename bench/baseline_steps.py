@@ -29,7 +29,7 @@ def main() -> None:
     import torch
 
     from combo_step import build_trainer
-    from study_steps import cpu_model
+    from combou_core import precision
     from combou_core.bc import BCTrainer
     from combou_core.combo import ComboTrainer
     from combou_core.config import BCConfig, CDSConfig
@@ -67,7 +67,7 @@ def main() -> None:
     for name, ms in med.items():
         rows.append({"method": name, "ms_per_step": round(ms, 2), "ratio_to_b1": round(ms / med["b1"], 3)})
         print(f"{name:>22}: {ms:6.2f} ms/step  ({ms / med['b1']:.2f} x b1)", flush=True)
-    print(json.dumps({"cpu": cpu_model(), "threads": 1, "torch": torch.__version__, "steps": args.steps,
+    print(json.dumps({"cpu": precision.cpu_model(), "threads": 1, "torch": torch.__version__, "steps": args.steps,
                       "rounds": args.rounds, "rows": rows}))
 
 

@@ -30,19 +30,11 @@ def synthetic_arrays(n: int, seed: int = 0, obs_dim: int = OBS_DIM, act_dim: int
 
 
 def cpu_info() -> dict:
-    """The CPU's model name (/proc/cpuinfo) and whether it has AMX tiles (torch's probe)."""
-    import platform
+    """The CPU's model name (/proc/cpuinfo) and whether it has AMX tiles (torch's probe), as the
+    project's manifests record them (combou_core/precision.py)."""
+    from combou_core.precision import amx_supported, cpu_model
 
-    model = platform.processor()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
-    return {"model": model, "amx": bool(probe()) if probe else False}
+    return {"model": cpu_model(), "amx": amx_supported()}
 
 
 def load_note() -> str:

@@ -12,22 +12,11 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import platform
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def main() -> None:
@@ -38,6 +27,7 @@ def main() -> None:
     import torch
 
     from combo_step import build_trainer
+    from combou_core import precision
     from combou_core.combo import ComboTrainer
     from combou_core.variants import VARIANTS
 
@@ -59,7 +49,7 @@ def main() -> None:
         rows.append({"hidden": list(hidden), "num_repeat": R, "push_down_states": reading, "variant": var,
                      "ms_per_step": round(ms, 2), "steps_per_30_min": int(1800 / ms * 1000)})
         print(f"{'x'.join(map(str, hidden)):>12} R={R:<3} {reading:<8} {var}: {ms:6.1f} ms/step", flush=True)
-    print(json.dumps({"cpu": cpu_model(), "threads": 1, "torch": torch.__version__, "rows": rows}))
+    print(json.dumps({"cpu": precision.cpu_model(), "threads": 1, "torch": torch.__version__, "rows": rows}))
 
 
 if __name__ == "__main__":
