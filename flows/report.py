@@ -48,7 +48,7 @@ import csv
 import logging
 import re
 import warnings
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Sequence
@@ -344,7 +344,8 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
              "**IQM** = interquartile mean of the final scores with its 95% stratified-bootstrap interval "
              "(rliable, 2000 resamples; — for a single seed). paper = the paper's Table 1 (final, mean ± std), "
              "or a number it quotes (marked *, with its source below the table). Every run is in `runs.csv`.", "",
-             f"**{collapse.describe()}.**" if collapse else "No evaluations were dropped (the collapse rule is off).", ""]
+             f"**{collapse.describe()}.**" if collapse else "No evaluations were dropped (the collapse rule is off).", "",
+             _machines_line(recs), ""]
     groups = [(e, p) for e in envs for p in (sweep_points([r for r in recs if r.env == e], axes) if axes else [""])]
     for e, point in groups:
         by_v: dict[str, list[RunRecord]] = defaultdict(list)
@@ -383,6 +384,14 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
                             if any(r.summary for r in included) else "") + ".")
         lines += [""] + notes + ([""] if notes else [])
     return "\n".join(lines)
+
+
+def _machines_line(recs: list[RunRecord]) -> str:
+    """Which CPUs trained the policies: runs pooled from several machines say so, since one key gives
+    other numbers on another CPU's kernels (seeds stay comparable, digits do not)."""
+    cpus = Counter(r.extra.get("cpu") or "a CPU not recorded (made before runs recorded it)" for r in recs)
+    return "Policies trained on: " + "; ".join(f"{n} run{'s' * (n > 1)} on {c}" for c, n in cpus.most_common()) \
+        + " (`cpu` in runs.csv)."
 
 
 def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: tuple[str, ...] = ("",)) -> None:

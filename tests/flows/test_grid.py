@@ -129,6 +129,7 @@ def test_report_writes_table_runs_csv_and_pngs(first_grid, home, tmp_path):
     final, iqm, best = [c.strip() for c in b1_row.split("|")[3:6]]
     assert float(final) <= float(best) and iqm == "—"  # one seed: its value, no "± 0.0", no interval
     assert "No evaluations were dropped" in md
+    assert f"Policies trained on: {len(VARIANTS)} runs on {precision.cpu_model()} (`cpu` in runs.csv)." in md
     assert {p.name for p in pngs} == {"curves_hopper.png", "q_hopper.png"}
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
     assert (tmp_path / "r" / "table1.md").read_text().startswith("# COMBOU report: t-grid")
@@ -183,11 +184,12 @@ def test_report_writes_every_evaluation_and_includes_an_earlier_reports_runs(fir
         assert [(int(e["epoch"]), float(e["normalized_score"])) for e in mine] == [(h.step, h.value) for h in hist]
         assert row["source"] == "store"
 
-    # Two earlier reports of runs this store lacks (other seeds): one with evals.csv, one without.
+    # Two earlier reports of runs this store lacks (other seeds): one with evals.csv, one without (and,
+    # as reports before the column, without `cpu`).
     def earlier(folder, seed, with_evals, env="hopper"):
         folder.mkdir()
         with open(folder / "runs.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w = csv.DictWriter(f, fieldnames=[k for k in rows[0] if with_evals or k != "cpu"], extrasaction="ignore")
             w.writeheader()
             for row in rows:
                 w.writerow({**row, "env": env, "seed": seed, "final": float(row["final"]) + (0 if with_evals else 1000)})
@@ -211,6 +213,9 @@ def test_report_writes_every_evaluation_and_includes_an_earlier_reports_runs(fir
         # without: runs.csv's own numbers, as they were
         assert float(got[(v, 8)]["final"]) == pytest.approx(float(row["final"]) + 1000, abs=1e-3)
     assert "s7: " in md and "†" in md and "so no curve" in md
+    assert (f"Policies trained on: {2 * len(rows)} runs on {precision.cpu_model()}; {len(rows)} runs on a CPU "
+            "not recorded (made before runs recorded it)") in md
+    assert {got[(v, 8)]["cpu"] for v in VARIANTS} == {""}
     assert "| B1 COMBO on L only | 2 |" in md and "## walker2d" in md
     # an env whose runs all lack evaluation rows gets no (empty) figure
     assert (tmp_path / "d" / "curves_hopper.png").exists() and not (tmp_path / "d" / "curves_walker2d.png").exists()
