@@ -184,9 +184,10 @@ class ComboTrainer(EpochLoop):
     def _eager_step(self) -> dict[str, torch.Tensor]:
         batch, slices = self.sample_batch()
         if self.u_filter is None:
-            return self.agent.update(batch, lambda pi: self.conservative_term(batch, slices, pi))
+            return self.agent.update(batch, lambda pi: self.conservative_term(batch, slices, pi), sources=slices)
         batch, slices, weights, info = self.u_filter(self.agent.critic, batch, slices, self.counts["U"])
-        out = self.agent.update(batch, lambda pi: self.conservative_term(batch, slices, pi, weights), weights)
+        out = self.agent.update(batch, lambda pi: self.conservative_term(batch, slices, pi, weights), weights,
+                                sources=slices)
         return {**out, **info}
 
     def _graph_key(self) -> tuple[int, ...]:

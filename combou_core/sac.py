@@ -83,11 +83,14 @@ class SAC(nn.Module):
             return batch.rew + self.cfg.gamma * (1.0 - batch.done) * q_next
 
     def update(self, batch: Batch, extra: Optional[Callable[[PolicyOnBatch], ExtraCriticTerm]] = None,
-               weights: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
+               weights: Optional[torch.Tensor] = None,
+               sources: Optional[dict[str, slice]] = None) -> dict[str, torch.Tensor]:
         """One gradient step on critics, actor and alpha. `extra` builds a term added to the critic
         loss from the step's `PolicyOnBatch`. `weights` (B,): per-row weights (Conservative Data
         Sharing's), making every mean over the batch a weighted mean; None is the plain mean.
-        Returns detached metric tensors."""
+        `sources`: the batch's rows per data source (COMBO's L, U, model); each gets its own TD loss
+        and mean Q (`loss/td_<src>`, `q/<src>`), so a critic that fits the model's rows but not the
+        real ones (or the reverse) shows. Returns detached metric tensors."""
         with torch.no_grad():
             next_dist = self.actor.dist(batch.next_obs)
         pi = PolicyOnBatch(self.actor.dist(batch.obs), next_dist)
@@ -99,9 +102,15 @@ class SAC(nn.Module):
             q, q_rows = q_all[:, : batch.obs.shape[0]], q_all[:, batch.obs.shape[0]:]
         else:
             q = self.critic(batch.obs, batch.act)  # (E, B)
-        td_loss = batch_mean((q - target.unsqueeze(0)).pow(2), weights).sum()
+        td_err = (q - target.unsqueeze(0)).pow(2)  # (E, B)
+        td_loss = batch_mean(td_err, weights).sum()
         critic_loss = td_loss
         metrics: dict[str, torch.Tensor] = {}
+        with torch.no_grad():
+            for src, rows in (sources or {}).items():
+                w = weights[rows] if weights is not None else None
+                metrics[f"loss/td_{src}"] = batch_mean(td_err[:, rows], w).sum()
+                metrics[f"q/{src}"] = q[:, rows].mean()
         if term is not None:
             extra_loss, extra_metrics = term.loss(q, q_rows)
             critic_loss = critic_loss + extra_loss

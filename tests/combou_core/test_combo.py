@@ -178,6 +178,24 @@ def test_run_yields_epoch_metrics(pendulum_combo_data):
     assert tr.step == 60 and tr.model_buffer.size > 0
 
 
+@pytest.mark.parametrize("variant", ["b1", "v2"])
+def test_td_loss_and_q_per_source_add_up_to_the_batch(pendulum_combo_data, pendulum_uds_combo_data, variant):
+    """`loss/td_<src>` and `q/<src>` are each source's own rows: weighted by the source's row count they
+    give back the batch's `loss/td` and `q/data` (the diagnostic a critic that fits the model's rows but
+    not L's needs), and the sources are exactly the variant's batch sources."""
+    data = pendulum_combo_data if variant == "b1" else pendulum_uds_combo_data
+    tr = ComboTrainer(data, tiny_combo_config(), VARIANTS[variant], None, seed=0)
+    tr.do_rollout()
+    m = {k: float(v) for k, v in tr.train_step().items()}
+    B = sum(tr.counts.values())
+    assert {k for k in m if k.startswith("loss/td_")} == {f"loss/td_{s}" for s in tr.counts}
+    assert set(tr.counts) == ({"L", "model"} if variant == "b1" else {"L", "U", "model"})
+    td = sum(n * m[f"loss/td_{s}"] for s, n in tr.counts.items()) / B
+    q = sum(n * m[f"q/{s}"] for s, n in tr.counts.items()) / B
+    assert td == pytest.approx(m["loss/td"], rel=1e-5) and q == pytest.approx(m["q/data"], rel=1e-5, abs=1e-6)
+    assert len({round(m[f"loss/td_{s}"], 6) for s in tr.counts}) == len(tr.counts)  # not one number copied
+
+
 def test_absurd_learning_rate_raises_divergence_error(pendulum_combo_data):
     cfg = tiny_combo_config(epochs=5, eval_episodes=0)
     cfg = cfg.replace(sac=cfg.sac.replace(critic_lr=1e8))
