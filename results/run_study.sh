@@ -105,8 +105,9 @@ if [ "$what" = crosscheck ] || [ "$what" = all ]; then
 fi
 if [ "$what" = baselines ] || [ "$what" = all ]; then
   # Issue 15: CQL+UDS, CDS+UDS and BC in the grid's experiment, so the report's table has their rows.
-  # BASE_VARIANTS picks some of them (session 8 ran bc first: minutes a run).
-  combou grid --envs hopper walker2d --variants ${BASE_VARIANTS:-cql_uds cds_uds bc} --seeds 0 1 2 --profile study --name study \
+  # BASE_VARIANTS, BASE_ENVS and BASE_SEEDS pick a part (session 8 ran bc first: minutes a run;
+  # session 11 began with walker2d, whose L and U were cached).
+  combou grid --envs ${BASE_ENVS:-hopper walker2d} --variants ${BASE_VARIANTS:-cql_uds cds_uds bc} --seeds ${BASE_SEEDS:-0 1 2} --profile study --name study \
     --runner process --workers "$WORKERS"
 fi
 if [ "$what" = sweeps ] || [ "$what" = all ]; then
