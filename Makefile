@@ -25,11 +25,10 @@ demo: install
 	@echo "Browse the runs: COMBOU_HOME=$(DEMO_HOME) $(VENV)/bin/combou ui --name demo --open   (it prints the runs table's URL)"
 
 # One test file per worker process (--dist loadfile: a module's fixtures, e.g. the signal chains' shared
-# reference run, are built once), as many workers as cores up to 4, the longest files first
-# (tests/conftest.py; --no-loadscope-reorder keeps that order). Most of the suite's time is launches
-# (interpreter, Prefect, MLflow start-up) that one process ran one after another.
+# reference run, are built once), as many workers as cores up to 4. Most of the suite's time is
+# launches (interpreter, Prefect, MLflow start-up) that one process ran one after another.
 test: install
-	OMP_NUM_THREADS=1 $(VENV)/bin/pytest -q --durations=15 -n auto --maxprocesses=4 --dist loadfile --no-loadscope-reorder
+	OMP_NUM_THREADS=1 $(VENV)/bin/pytest -q --durations=15 -n auto --maxprocesses=4 --dist loadfile
 
 export OMP_WAIT_POLICY := PASSIVE
 
