@@ -12,10 +12,5 @@ run() { bash results/run_study.sh "$@"; }
 GRID_ENVS=walker2d GRID_SEEDS=1 GRID_VARIANTS="v2 v3 v1" run grid
 GRID_ENVS=walker2d GRID_SEEDS=2 GRID_VARIANTS="v2 v3 v1" run grid
 wait
-# then chain_s9.sh's rest: hopper's 12 runs, the baselines, the sweeps, d3rlpy, the report
-export WORKERS=2
-GRID_ENVS=hopper GRID_SEEDS="0 1 2" run grid
-BASE_VARIANTS="cql_uds cds_uds" run baselines
-run sweeps
-run crosscheck
-run report
+# then what is left of the study (kept current in one list)
+bash results/chain_rest.sh

@@ -12,11 +12,5 @@ GRID_ENVS=walker2d GRID_SEEDS=1 GRID_VARIANTS="v2 v3" WORKERS=2 run grid &
 BASE_ENVS=walker2d BASE_SEEDS=0 BASE_VARIANTS=cql_uds WORKERS=1 run baselines &
 BASE_ENVS=walker2d BASE_SEEDS=0 BASE_VARIANTS=cds_uds WORKERS=1 run baselines
 wait
-# what is left, in chain_s10.sh's order
-export WORKERS=2
-GRID_ENVS=walker2d GRID_SEEDS=2 run grid
-GRID_ENVS=hopper GRID_SEEDS="0 1 2" run grid
-BASE_VARIANTS="cql_uds cds_uds" run baselines
-run sweeps
-run crosscheck
-run report
+# then what is left of the study (kept current in one list)
+bash results/chain_rest.sh

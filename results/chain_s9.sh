@@ -23,10 +23,5 @@ PAR_SEEDS=0 run parity  # session 7's bf16 seed 0 left numbers only (results/REA
 BASE_VARIANTS=bc run baselines
 GRID_ENVS=walker2d GRID_SEEDS=1 GRID_VARIANTS="v1 v2 v3" run grid
 wait
-export WORKERS=2
-GRID_ENVS=walker2d GRID_SEEDS=2 run grid
-GRID_ENVS=hopper GRID_SEEDS="0 1 2" run grid
-BASE_VARIANTS="cql_uds cds_uds" run baselines
-run sweeps
-run crosscheck  # the rest: d3rlpy's hopper UDS seed 1 and walker2d
-run report
+# then what is left of the study (kept current in one list)
+bash results/chain_rest.sh

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# What is left of the study, in one list kept current (each chain_sN.sh records one session's order
+# and ends here). Every step resumes from cache and checkpoints (a d3rlpy run does not), so rerunning
+# this file continues where it stopped. Two workers: never more jobs than cores (results/README.md).
+cd "$(dirname "$0")/.."
+export STUDY="${STUDY:-$HOME/combou-study}" WORKERS=2
+run() { bash results/run_study.sh "$@"; }
+GRID_ENVS=walker2d GRID_SEEDS=2 run grid
+GRID_ENVS=hopper GRID_SEEDS="0 1 2" run grid
+BASE_VARIANTS="cql_uds cds_uds" run baselines
+run sweeps
+run crosscheck  # d3rlpy's hopper UDS seed 1 and walker2d
+run report
