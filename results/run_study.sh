@@ -31,6 +31,15 @@ CODE="$STUDY/code-${head:0:12}"  # one snapshot per commit: a step still running
 ) 9>"$STUDY/.snapshot.lock"
 cd "$CODE"
 export COMBOU_HOME="${COMBOU_HOME:-$STUDY/home}" PYTHONPATH="$CODE" OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
+# `nice` orders processes within one session only while the kernel groups them by session
+# (/proc/sys/kernel/sched_autogroup_enabled = 1 on these machines): a study started with setsid,
+# niced, took half the cores from a test suite in another session (measured: results/README.md). A
+# study launched in a session of its own (`setsid nohup bash results/run_study.sh ...` or a chain_*.sh)
+# lowers its session's group too; run from a terminal it leaves the terminal's group alone.
+leader="$(ps -o args= -p "$(ps -o sid= -p $$ | tr -d ' ')" 2>/dev/null || true)"
+case "$leader" in
+  *results/run_study.sh*|*results/chain_*) [ -w /proc/self/autogroup ] && echo 10 > /proc/self/autogroup ;;
+esac
 combou() { nice -n 10 "$PY" -m flows.cli "$@"; }
 what="${1:-all}"
 
