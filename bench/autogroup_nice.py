@@ -13,11 +13,12 @@ results/run_study.sh does for a detached study).
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import psutil
 
 NICE = 19
 
@@ -30,8 +31,8 @@ def spin(group_nice: int | None, nice: int) -> subprocess.Popen:
 
 
 def cpu_seconds(proc: subprocess.Popen) -> float:
-    fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+    times = psutil.Process(proc.pid).cpu_times()  # the loop itself: bash and nice exec into it
+    return times.user + times.system
 
 
 def main() -> None:
