@@ -27,6 +27,18 @@ serialize, and hash into artifact keys, exactly as before these columns existed)
 
 The filter's settings are configuration (`CDSConfig`, the pipeline's [cds] section), not columns.
 
+The ablations (`ABLATIONS`) change one column of a paper row, the rollout starts, to tell apart the
+two things b2, v2 and v3 do with U that b1 and v1 do not: put U's rows in the critic batch, and branch
+rollouts from U's states (99% of L∪U's, so most model rows start there). On Walker2d every variant
+that does both failed and both that do neither learned (results/README.md):
+
+| variant    | as   | changed column          | U's rows in the critic batch | rollouts branch from U |
+|------------|------|-------------------------|------------------------------|------------------------|
+| v2_lstarts | v2   | rollout starts L        | yes (r = 0)                  | no                     |
+| v1_ustarts | v1   | rollout starts L∪U      | no                           | yes                    |
+
+Each reuses its paper row's dynamics and reward models (and v2_lstarts v2's U labels).
+
 A row with no model share in its critic batch has no dynamics model, reward model or rollouts: its
 `dynamics_data`, `reward_data` and `rollout_starts` are empty, and its plan has no such stages.
 Model-free CQL is COMBO with no model data: the critic batch is real data only, and the push-down
@@ -197,13 +209,25 @@ VARIANTS: dict[str, VariantSpec] = {v.name: v for v in [
                 ("model",), ("L", "U"), ("L", "U"), u_filter="cds"),
     VariantSpec("bc", "behaviour cloning on L", _NO_MODEL, _NO_MODEL, "none", (("L", 1.0),), (), (), _NO_MODEL,
                 learner="bc"),
+    # Ablations: a paper row with its rollout starts changed.
+    VariantSpec("v1_ustarts", "U for dynamics and rollout starts (v1, rollouts from L∪U)", ("L", "U"), ("L",),
+                "none", _HALF, ("model",), ("L",), ("L", "U")),
+    VariantSpec("v2_lstarts", "UDS with rollouts from L only (v2, rollouts from L)", ("L", "U"), ("L", "U"),
+                "zero", _QUARTERS, ("model",), ("L", "U"), ("L",)),
 ]}
 
 PAPER_VARIANTS = ("b1", "b2", "v1", "v2", "v3")
 """The paper's five: `--variants all` (what a running study's command has always meant)."""
 BASELINES = ("cql", "cql_uds", "cds_uds", "combo_cds", "bc")
 """The comparisons: `--variants baselines`."""
-VARIANT_GROUPS = {"all": PAPER_VARIANTS, "baselines": BASELINES}
+ABLATIONS = ("v1_ustarts", "v2_lstarts")
+"""One column of a paper row changed (the rollout starts): `--variants ablations`."""
+VARIANT_GROUPS = {"all": PAPER_VARIANTS, "baselines": BASELINES, "ablations": ABLATIONS}
+
+
+def family(name: str) -> str:
+    """The group a variant belongs to, for the `family` tag of its MLflow runs: paper, baseline or ablation."""
+    return {**{v: "paper" for v in PAPER_VARIANTS}, **{v: "ablation" for v in ABLATIONS}}.get(name, "baseline")
 
 
 def resolve_variants(names: Sequence[str]) -> list[str]:

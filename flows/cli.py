@@ -27,7 +27,8 @@ VARIANTS_HELP = (" | ".join(VARIANTS) + " | groups: " +
 
 def _variants(names: list[str]) -> list[str]:
     """Names and groups: `all` is the paper's five variants (as it always was), `baselines` the
-    comparisons (CQL, CQL+UDS, CDS+UDS, COMBO+CDS, BC); `all baselines` is both."""
+    comparisons (CQL, CQL+UDS, CDS+UDS, COMBO+CDS, BC), `ablations` the rollout-start ablations;
+    `all baselines` is both of the first two."""
     return resolve_variants(names)
 
 

@@ -29,7 +29,7 @@ from prefect.cache_policies import CacheKeyFnPolicy  # noqa: E402
 
 from combou_core.envs import short_name  # noqa: E402
 from combou_core.errors import CombouError  # noqa: E402
-from combou_core.variants import PAPER_VARIANTS, VARIANTS, VariantSpec  # noqa: E402
+from combou_core.variants import VARIANTS, VariantSpec, family  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
 from pipeline.stages import (POLICY_STAGES, TRAINING_STAGES, StageCall, StageContext, plan_calls,  # noqa: E402
                              plan_run, policy_call, run_stage, stage_precision)
@@ -246,7 +246,7 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
             parent, run_name, identity, params,
             {"env": short_name(env), "variant": variant, "seed": str(seed), "profile": cfg.profile, "grid": name,
              "learner": spec.learner, "model_based": str(spec.uses_model).lower(),
-             "family": "paper" if variant in PAPER_VARIANTS else "baseline",
+             "family": family(variant),
              "combou.matmul_precision": resolved, **point.tags})
 
     # A stage's log line names the sweep points it serves when it does not serve them all.

@@ -15,8 +15,8 @@ from combou_core.combo import ComboData, ComboTrainer
 from combou_core.config import ComboConfig, EnsembleConfig, RolloutConfig
 from combou_core.dynamics import ProbabilisticEnsemble
 from combou_core.labeling import unlabeled_rewards
-from combou_core.variants import (BASELINES, PAPER_VARIANTS, SOURCES, VARIANTS, VariantError, VariantSpec, get_variant,
-                                   resolve_variants)
+from combou_core.variants import (ABLATIONS, BASELINES, PAPER_VARIANTS, SOURCES, VARIANTS, VariantError, VariantSpec,
+                                   family, get_variant, resolve_variants)
 
 OBS, ACT = 3, 1
 U_MARK, MODEL_MARK = 7.0, -7.0  # U and model states are constant rows, L states are N(0, 1)
@@ -33,7 +33,11 @@ EXPECTED = {
     "cql_uds": ({"L": 128, "U": 128},            {"L", "U"},     {"L", "U"},   "zero",      set(),      set()),
     "cds_uds": ({"L": 128, "U": 128},            {"L", "U"},     {"L", "U"},   "zero",      set(),      set()),
     "combo_cds": ({"L": 128, "U": 64, "model": 64}, {"model"},   {"L", "U"},   "zero",      {"L", "U"}, {"L", "U"}),
+    "v1_ustarts": ({"L": 128, "model": 128},     {"model"},      {"L"},        "none",      {"L", "U"}, {"L"}),
+    "v2_lstarts": ({"L": 128, "U": 64, "model": 64}, {"model"},  {"L", "U"},   "zero",      {"L", "U"}, {"L", "U"}),
 }
+# Where rollouts branch from, for the rows with a model.
+STARTS = {"b1": {"L"}, "v1": {"L"}, "v2_lstarts": {"L"}}  # every other model row: L ∪ U
 
 
 def source_of(rows: torch.Tensor) -> list[str]:
@@ -89,10 +93,11 @@ def test_variant_routing(name, push_down_states):
     assert trainer.counts == counts
     assert sum(trainer.counts.values()) == trainer.cfg.sac.batch_size
 
-    # Rollouts branch from L for b1/v1, from L ∪ U for the others; CQL has no model to roll out.
+    # Rollouts branch from L for b1/v1/v2_lstarts, from L ∪ U for the others; CQL has no model to roll out.
     if v.uses_model:
-        starts = set(source_of(trainer.start_obs))
-        assert starts == ({"L"} if name in ("b1", "v1") else {"L", "U"})
+        starts = source_of(trainer.start_obs)
+        assert set(starts) == STARTS.get(name, {"L", "U"})
+        assert len(starts) == 300 * len(STARTS.get(name, {"L", "U"}))  # all of each source's rows
     else:
         assert trainer.model_buffer is None and not hasattr(trainer, "start_obs")
 
@@ -237,6 +242,14 @@ def test_model_free_rows_have_no_model_stages_and_bc_no_critic_routing():
     assert {k: v for k, v in cc.items() if k not in ("name", "u_filter")} == {k: v for k, v in v2.items() if k != "name"}
 
 
+def test_ablations_change_only_the_rollout_starts_of_their_paper_row():
+    for name, row, starts in (("v1_ustarts", "v1", ["L", "U"]), ("v2_lstarts", "v2", ["L"])):
+        a, p = VARIANTS[name].to_dict(), VARIANTS[row].to_dict()
+        assert a["rollout_starts"] == starts != p["rollout_starts"]
+        assert {k: v for k, v in a.items() if k not in ("name", "rollout_starts")} == \
+               {k: v for k, v in p.items() if k not in ("name", "rollout_starts")}
+
+
 def test_new_columns_stay_out_of_the_paper_rows_dicts():
     """The five rows' dicts are their artifact keys' input: exactly the eight keys they always had."""
     for name in PAPER_VARIANTS:
@@ -250,8 +263,11 @@ def test_variant_groups():
     assert resolve_variants(["all"]) == list(PAPER_VARIANTS) == ["b1", "b2", "v1", "v2", "v3"]
     assert resolve_variants(["baselines"]) == list(BASELINES) == ["cql", "cql_uds", "cds_uds", "combo_cds", "bc"]
     assert resolve_variants(["bc", "ALL", "b1"]) == ["b1", "b2", "v1", "v2", "v3", "bc"]  # table order, each once
-    assert list(VARIANTS) == [*PAPER_VARIANTS, *BASELINES]
-    with pytest.raises(VariantError, match="unknown variant 'cql2'.*groups?: all \\(b1 b2 v1 v2 v3\\), baselines"):
+    assert resolve_variants(["ablations"]) == list(ABLATIONS) == ["v1_ustarts", "v2_lstarts"]
+    assert list(VARIANTS) == [*PAPER_VARIANTS, *BASELINES, *ABLATIONS]
+    assert [family(v) for v in ("b1", "v3", "cql", "bc", "v1_ustarts", "v2_lstarts")] == \
+           ["paper", "paper", "baseline", "baseline", "ablation", "ablation"]
+    with pytest.raises(VariantError, match="unknown variant 'cql2'.*groups?: all \\(b1 b2 v1 v2 v3\\), baselines.*, ablations"):
         resolve_variants(["cql2"])
 
 

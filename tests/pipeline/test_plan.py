@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from combou_core.variants import BASELINES, PAPER_VARIANTS, VARIANTS
+from combou_core.variants import ABLATIONS, BASELINES, PAPER_VARIANTS, VARIANTS
 from pipeline.config import load_config
 from pipeline.stages import plan_run, policy_call
 from pipeline.store import ArtifactStore
@@ -62,6 +62,15 @@ def test_combo_cds_reuses_v2s_models_and_only_cds_rows_hash_the_cds_settings(sto
         assert plan(store, v, overrides=changed)["evaluate"].key == plan(store, v)["evaluate"].key
 
 
+@pytest.mark.parametrize("ablation, row", [("v1_ustarts", "v1"), ("v2_lstarts", "v2")])
+def test_an_ablation_reuses_its_paper_rows_models_and_has_its_own_policy(store, ablation, row):
+    a, p = plan(store, ablation), plan(store, row)
+    assert set(a) == set(p)  # the same stages: v1_ustarts reads U's states without labeling U
+    for stage in set(a) - {"train_combo", "evaluate"}:
+        assert a[stage].key == p[stage].key
+    assert a["train_combo"].key != p["train_combo"].key
+
+
 def test_bc_takes_its_loss_from_bc_and_its_budget_from_combo(store):
     calls = plan(store, "bc")
     cfg = calls["train_bc"].config["bc"]
@@ -76,7 +85,7 @@ def test_bc_takes_its_loss_from_bc_and_its_budget_from_combo(store):
 
 
 def test_every_variant_has_one_policy_stage_and_an_evaluation(store):
-    for v in (*PAPER_VARIANTS, *BASELINES):
+    for v in (*PAPER_VARIANTS, *BASELINES, *ABLATIONS):
         calls = plan(store, v)
         assert sum(s in calls for s in ("train_combo", "train_bc")) == 1
         assert calls["evaluate"].inputs[0][1] is policy_call(calls)
