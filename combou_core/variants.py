@@ -37,7 +37,7 @@ that does both failed and both that do neither learned (results/README.md):
 | v2_lstarts | v2   | rollout starts L        | yes (r = 0)                  | no                     |
 | v1_ustarts | v1   | rollout starts L∪U      | no                           | yes                    |
 
-Each reuses its paper row's dynamics and reward models (and v2_lstarts v2's U labels).
+Each reuses its paper row's dynamics and reward models (the same keys); only its policy is new.
 
 A row with no model share in its critic batch has no dynamics model, reward model or rollouts: its
 `dynamics_data`, `reward_data` and `rollout_starts` are empty, and its plan has no such stages.
