@@ -122,10 +122,12 @@ fi
 if [ "$what" = starts ] || [ "$what" = all ]; then
   # Why b2, v2 and v3 fail on Walker2d: they put U's rows in the critic batch and branch rollouts from
   # U's states; b1 and v1 do neither. The ablations split the two (combou_core/variants.py): v2 with
-  # rollouts from L only, v1 with rollouts from L∪U; v1 and v2 are the main grid's runs (same keys).
-  # STARTS_ENVS / STARTS_SEEDS pick a part (seed 2 first: the seed whose models chain_rest.sh makes).
-  combou grid --envs ${STARTS_ENVS:-walker2d} --variants v1 v1_ustarts v2 v2_lstarts --seeds ${STARTS_SEEDS:-2 1} \
-    --profile study --name rollout-starts --runner process --workers "$WORKERS"
+  # rollouts from L only, v1 with rollouts from L∪U. In the grid's experiment, so the report's table
+  # puts them beside v1 and v2 (and a seed whose v1/v2 runs are done is not run again); they reuse v1's
+  # and v2's models. STARTS_ENVS / STARTS_SEEDS pick a part (seed 2 first: the seed whose models
+  # chain_rest.sh makes just before).
+  combou grid --envs ${STARTS_ENVS:-walker2d} --variants ablations --seeds ${STARTS_SEEDS:-2 1} \
+    --profile study --name study --runner process --workers "$WORKERS"
 fi
 if [ "$what" = sweeps ] || [ "$what" = all ]; then
   # Issue 17: the label budget (n_labeled 10k is the main grid's point) and U's quality (all three U
@@ -152,7 +154,6 @@ if [ "$what" = report ] || [ "$what" = all ]; then
   report study-bf16 bf16-parity || true  # once the parity step ran
   report study-candidates candidates || true
   report walker-horizon1 walker-horizon1 || true
-  report rollout-starts rollout-starts || true  # once the starts step ran
   report label-budget label-budget || true  # once the sweeps ran
   report u-quality u-quality || true
   [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
