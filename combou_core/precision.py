@@ -22,7 +22,7 @@ set S6).
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator
+from typing import Iterator, Optional
 
 import torch
 
@@ -54,19 +54,34 @@ def check_setting(value: object, where: str = "matmul_precision") -> str:
     return str(value)
 
 
-def cpu_model() -> str:
-    """The CPU's model name as /proc/cpuinfo gives it ("AMD EPYC", "Intel(R) Xeon(R) Processor"):
-    recorded with every artifact, since the same key gives other numbers on another CPU's kernels."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
+def cpu_model(cpuinfo: Optional[str] = None) -> str:
+    """The CPU's model name as /proc/cpuinfo gives it, with its family and model numbers ("AMD EPYC
+    (family 25, model 1)", "Intel(R) Xeon(R) Processor (family 6, model 143)"): recorded with every
+    artifact, since the same key gives other numbers on another CPU's kernels. The numbers are there
+    because a hypervisor may show no more of the name than that, and "AMD EPYC" is then every
+    generation from Zen 1 (family 23) to Zen 3 and 4 (family 25), at different speeds."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            cpuinfo = ""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if not sep:
+            if fields:
+                break  # the first processor's block is enough
+            continue
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name")
+    if not name:
+        import platform
 
-    return platform.processor() or "unknown"
+        return platform.processor() or "unknown"
+    if "cpu family" in fields and "model" in fields:
+        return f"{name} (family {fields['cpu family']}, model {fields['model']})"
+    return name
 
 
 def amx_supported() -> bool:

@@ -149,3 +149,14 @@ def test_evaluation_acts_in_fp32_inside_a_bf16_block():
 def _fp32(fn):
     with precision.matmul_precision("highest"):
         return fn()
+
+
+def test_the_cpu_model_names_the_family_and_model_of_the_first_processor():
+    # Two processors of a 2-core VM whose hypervisor shows only "AMD EPYC" as the name.
+    cpuinfo = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
+               "model name\t: AMD EPYC\nflags\t\t: fpu avx2\n\n"
+               "processor\t: 1\ncpu family\t: 23\nmodel\t\t: 49\nmodel name\t: Other\n")
+    assert precision.cpu_model(cpuinfo) == "AMD EPYC (family 25, model 1)"
+    # Without the numbers (not x86) the name alone; with no name at all, the platform's word.
+    assert precision.cpu_model("processor\t: 0\nmodel name\t: Some ARM core\n") == "Some ARM core"
+    assert precision.cpu_model("") != ""
