@@ -2,14 +2,16 @@
 # What is left of the study, in one list kept current (each chain_sN.sh records one session's order
 # and ends here). Every step resumes from cache and checkpoints (a d3rlpy run does not), so rerunning
 # this file continues where it stopped. Two workers: never more jobs than cores (results/README.md).
+# Each line names only the runs not yet in results/ (a fresh store would otherwise make them again).
 cd "$(dirname "$0")/.."
 export STUDY="${STUDY:-$HOME/combou-study}" WORKERS=2
 run() { bash results/run_study.sh "$@"; }
-GRID_ENVS=walker2d GRID_SEEDS=2 run grid
-STARTS_SEEDS=2 run starts  # walker2d seed 2's models, just made: U in the batch vs rollouts from U
-GRID_ENVS=hopper GRID_SEEDS="0 1 2" run grid
-BASE_VARIANTS="cql_uds cds_uds" run baselines
+# Walker2d first: its data serve the ablations' second seed and the model-free baselines.
+STARTS_SEEDS=1 run starts  # U in the batch vs rollouts from U (seed 2 in session 14)
+BASE_ENVS=walker2d BASE_SEEDS=1 BASE_VARIANTS=cql_uds run baselines  # seeds 0 and 2 are in
+BASE_ENVS=walker2d BASE_SEEDS="0 1 2" BASE_VARIANTS=cds_uds run baselines
+BASE_ENVS=hopper BASE_SEEDS="1 2" BASE_VARIANTS="cql_uds cds_uds" run baselines  # seed 0 is in
 run sweeps
-STARTS_SEEDS=1 run starts  # a second seed of the ablation
+GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="b2 v1 v2 v3" run grid  # again, for the curves `earlier/` lacks
 run crosscheck  # d3rlpy's hopper UDS seed 1 and walker2d
 run report
