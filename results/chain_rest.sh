@@ -8,8 +8,12 @@ export STUDY="${STUDY:-$HOME/combou-study}" WORKERS=2
 run() { bash results/run_study.sh "$@"; }
 # Walker2d first: its data serve the ablations' second seed and the model-free baselines.
 STARTS_SEEDS=1 run starts  # U in the batch vs rollouts from U (seed 2 in session 14)
-BASE_ENVS=walker2d BASE_SEEDS=1 BASE_VARIANTS=cql_uds run baselines  # seeds 0 and 2 are in
-BASE_ENVS=walker2d BASE_SEEDS="0 1 2" BASE_VARIANTS=cds_uds run baselines
+# Walker2d's four baselines as two one-worker lanes of two runs each: one two-worker launch per
+# variant would leave a core idle for the odd run of each (cql_uds has seeds 0 and 2 in).
+( BASE_ENVS=walker2d BASE_SEEDS=1 BASE_VARIANTS=cql_uds WORKERS=1 run baselines
+  BASE_ENVS=walker2d BASE_SEEDS=2 BASE_VARIANTS=cds_uds WORKERS=1 run baselines ) &
+BASE_ENVS=walker2d BASE_SEEDS="0 1" BASE_VARIANTS=cds_uds WORKERS=1 run baselines
+wait
 BASE_ENVS=hopper BASE_SEEDS="1 2" BASE_VARIANTS="cql_uds cds_uds" run baselines  # seed 0 is in
 run sweeps
 GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="b2 v1 v2 v3" run grid  # again, for the curves `earlier/` lacks

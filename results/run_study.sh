@@ -124,8 +124,8 @@ if [ "$what" = starts ] || [ "$what" = all ]; then
   # U's states; b1 and v1 do neither. The ablations split the two (combou_core/variants.py): v2 with
   # rollouts from L only, v1 with rollouts from L∪U. In the grid's experiment, so the report's table
   # puts them beside v1 and v2 (and a seed whose v1/v2 runs are done is not run again); they reuse v1's
-  # and v2's models. STARTS_ENVS / STARTS_SEEDS pick a part (seed 2 first: the seed whose models
-  # chain_rest.sh makes just before).
+  # and v2's models (made here if the store lacks them). STARTS_ENVS / STARTS_SEEDS pick a part
+  # (session 14 ran seed 2, just after that seed's grid runs; chain_rest.sh has seed 1 left).
   combou grid --envs ${STARTS_ENVS:-walker2d} --variants ablations --seeds ${STARTS_SEEDS:-2 1} \
     --profile study --name study --runner process --workers "$WORKERS"
 fi
