@@ -24,24 +24,31 @@ def _require(ok: bool, name: str, message: str) -> None:
         raise ConfigError(f"{name}: {message}")
 
 
+def _number(obj: Any, n: str) -> Any:
+    """The field's value, or a ConfigError if it is not a number (a string from `--set` that did not
+    parse as one says so, not "must be > 0")."""
+    v = getattr(obj, n)
+    _require(isinstance(v, (int, float)) and not isinstance(v, bool), f"{type(obj).__name__}.{n}",
+             f"must be a number, got {v!r}")
+    return v
+
+
 def _positive(obj: Any, *names: str) -> None:
     for n in names:
-        v = getattr(obj, n)
-        _require(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0, f"{type(obj).__name__}.{n}",
-                 f"must be > 0, got {v!r}")
+        v = _number(obj, n)
+        _require(v > 0, f"{type(obj).__name__}.{n}", f"must be > 0, got {v!r}")
 
 
 def _non_negative(obj: Any, *names: str) -> None:
     for n in names:
-        v = getattr(obj, n)
-        _require(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0,
-                 f"{type(obj).__name__}.{n}", f"must be >= 0, got {v!r}")
+        v = _number(obj, n)
+        _require(v >= 0, f"{type(obj).__name__}.{n}", f"must be >= 0, got {v!r}")
 
 
 def _fraction(obj: Any, *names: str, open_low: bool = False) -> None:
     for n in names:
-        v = getattr(obj, n)
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (0 < v <= 1 if open_low else 0 <= v <= 1)
+        v = _number(obj, n)
+        ok = 0 < v <= 1 if open_low else 0 <= v <= 1
         _require(ok, f"{type(obj).__name__}.{n}", f"must be in {'(0, 1]' if open_low else '[0, 1]'}, got {v!r}")
 
 

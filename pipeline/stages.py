@@ -50,7 +50,7 @@ from combou_core import precision
 from combou_core.variants import VariantSpec
 
 from .config import PipelineConfig
-from .dataset import DATA_FILE, DATASET_STAGE, Dataset, find_dataset_artifact, read_dataset, write_dataset
+from .dataset import DATA_FILE, DATASET_STAGE, Dataset, read_dataset, write_dataset
 from .expert import expert_paths
 from .remote import mirror_from_env
 from .store import Artifact, ArtifactStore, artifact_key, file_digest
@@ -441,7 +441,11 @@ def dataset_call(source: str, env_id: str, n: int, seed: int, store: ArtifactSto
             return generation_call(env_id, source, n, seed)
         except CombouError as e:
             raise CombouError(f"data.{role}_source {source} with data.n_{role} {n}: {e}") from None
-    art = find_dataset_artifact(store, source)
+    try:
+        art = store.find(DATASET_STAGE, source)
+    except KeyError as e:  # a typo of a source name lands here too: name both kinds
+        raise CombouError(f"data.{role}_source {source!r}: not a generated source ({', '.join(GENERATED_SOURCES)}) "
+                          f"and {e.args[0]} (`combou data list` lists the stored ones)") from None
     info = art.manifest.get("metrics", {})
     if info.get("env_id") not in (None, env_id):
         raise CombouError(f"dataset {source} is for {info['env_id']}, not {env_id}")

@@ -21,7 +21,7 @@ CASES = [
     ("unknown-key", ["grid", "--set", "combo.cql_wieght=1"], "unknown key 'cql_wieght'"),
     ("not-a-section", ["grid", "--set", "combo.epochs.x=1"], "'epochs' is not a config section"),
     ("set-without-value", ["grid", "--set", "combo.cql_weight"], "expected KEY=VALUE"),
-    ("not-a-number", ["grid", "--set", "combo.temperature=warm"], "ComboConfig.temperature: must be > 0, got 'warm'"),
+    ("not-a-number", ["grid", "--set", "combo.temperature=warm"], "ComboConfig.temperature: must be a number, got 'warm'"),
     ("not-an-integer", ["grid", "--set", "combo.epochs=2.5"], "combo.epochs: expected an integer, got 2.5"),
     ("not-a-bool", ["grid", "--set", "combo.sac.deterministic_backup=1"], "expected true or false"),
     ("fraction-out-of-range", ["grid", "--set", "dynamics.labeled_fraction=1.5"], "labeled_fraction: must be in (0, 1)"),
@@ -33,7 +33,9 @@ CASES = [
     ("zero-size", ["grid", "--set", "data.n_labeled=0"], "DataConfig.n_labeled: must be > 0"),
     ("zero-threads", ["grid", "--set", "run.threads=0"], "RunSettings.threads: must be > 0"),
     ("bad-device", ["grid", "--set", "run.device=tpu"], "RunSettings.device: must be 'cpu' or 'cuda[:N]'"),
-    ("unknown-dataset", ["grid", "--set", "data.labeled_source=deadbeef"], "dataset 'deadbeef'"),
+    ("unknown-dataset", ["grid", "--set", "data.labeled_source=deadbeef"],
+     "data.labeled_source 'deadbeef': not a generated source (expert, random, medium, medium-replay, medium-expert) "
+     "and no dataset artifact matches 'deadbeef'"),
     ("negative-seed", ["grid", "--seeds", "-1"], "seeds must be >= 0"),
     ("missing-config-file", ["grid", "--config", "/nonexistent/c.toml"], "config file /nonexistent/c.toml does not exist"),
     ("zero-workers", ["grid", "--workers", "0"], "--workers must be >= 1"),
@@ -51,7 +53,7 @@ CASES = [
     ("sweep-repeated-value", ["grid", "--sweep", "combo.cql_weight=1,1.0"], "value 1.0 given twice"),
     ("sweep-speed-setting", ["grid", "--sweep", "run.threads=1,2"], "--sweep run.threads: it changes speed"),
     ("sweep-unknown-dataset", ["grid", "--sweep", "data.unlabeled_source=random,deadbeef"],
-     "sweep point unlabeled_source=deadbeef: dataset 'deadbeef'"),
+     "sweep point unlabeled_source=deadbeef: data.unlabeled_source 'deadbeef': not a generated source"),
     ("sweep-replay-too-small", ["grid", "--sweep", "data.unlabeled_source=random,medium-replay", "--set",
                                 "data.n_unlabeled=50000000"], "sweep point unlabeled_source=medium-replay: data.unlabeled_source "
                                 "medium-replay with data.n_unlabeled 50000000: medium-replay for Hopper-v5 holds 62000"),

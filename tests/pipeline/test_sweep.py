@@ -91,7 +91,7 @@ def test_points_are_validated_as_a_whole_not_axis_by_axis():
 
 @pytest.mark.parametrize("arg, message", [
     ("data.n_labled=1,2", "--sweep data.n_labled: unknown key 'n_labled'"),
-    ("data.n_labeled=1000,abc", "--sweep data.n_labeled=abc: DataConfig.n_labeled: must be > 0, got 'abc'"),
+    ("data.n_labeled=1000,abc", "--sweep data.n_labeled=abc: DataConfig.n_labeled: must be a number, got 'abc'"),
     ("data.n_labeled=2.5", "--sweep data.n_labeled=2.5: data.n_labeled: expected an integer, got 2.5"),
     ("combo.cql_weight=1,1.0", "--sweep combo.cql_weight: value 1.0 given twice"),
     ("combo.sac=1,2", "--sweep combo.sac: 'sac' is a config section, not a setting"),
