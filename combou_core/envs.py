@@ -7,6 +7,7 @@ rollouts.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Optional
@@ -37,6 +38,7 @@ def resolve_env_id(name: str) -> str:
     if name in ENV_IDS:
         return ENV_IDS[name]
     if name in gym.registry:
+        env_spec(name)  # an env COMBO cannot run (discrete actions, image observations) fails here, by name
         return name
     raise EnvError(f"unknown env {name!r}: use one of {sorted(ENV_IDS)} or a registered gymnasium id")
 
@@ -67,10 +69,20 @@ class EnvSpec:
     max_episode_steps: Optional[int]
 
 
+@functools.lru_cache(maxsize=None)  # an EnvSpec is frozen; making an env costs ~50 ms
 def env_spec(env_id: str) -> EnvSpec:
-    env = gym.make(env_id)
+    """The dimensions and action bounds of `env_id`; EnvError if its spaces are not flat Boxes (the
+    dynamics model, the actor and the critic all take flat float vectors)."""
+    try:
+        env = gym.make(env_id)
+    except Exception as e:  # noqa: BLE001 - a missing extra (Atari ROMs, box2d) or a broken registration
+        raise EnvError(f"env {env_id!r} cannot be made: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
     try:
         obs_space, act_space = env.observation_space, env.action_space
+        for what, space in (("observation", obs_space), ("action", act_space)):
+            if not (isinstance(space, gym.spaces.Box) and len(space.shape) == 1):
+                raise EnvError(f"env {env_id!r}: its {what} space is {space}; COMBO needs a flat Box (continuous "
+                               f"vectors)")
         return EnvSpec(env_id, int(obs_space.shape[0]), int(act_space.shape[0]),
                        tuple(float(x) for x in act_space.low), tuple(float(x) for x in act_space.high),
                        env.spec.max_episode_steps if env.spec else None)

@@ -122,11 +122,33 @@ def test_env_without_healthy_params_warns_and_never_terminates():
     assert out.dtype == torch.bool and out.shape == (7,) and not bool(out.any())
 
 
+class _ImageEnv(gym.Env):
+    observation_space = gym.spaces.Box(0, 255, (8, 8, 3), dtype=np.uint8)
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,))
+
+
+def _broken_env():
+    raise ImportError("no physics here")
+
+
 def test_env_names_specs_and_normalized_scores():
     assert resolve_env_id("hopper") == "Hopper-v5" and resolve_env_id("walker2d") == "Walker2d-v5"
     assert resolve_env_id("InvertedPendulum-v5") == "InvertedPendulum-v5"
     with pytest.raises(EnvError, match="hopper"):
         resolve_env_id("hoper")
+    # A registered env COMBO cannot run is named with its space, not an IndexError later.
+    with pytest.raises(EnvError, match=r"^env 'CartPole-v1': its action space is Discrete\(2\); COMBO needs a flat Box"):
+        resolve_env_id("CartPole-v1")
+    gym.register("combou-test/Image-v0", entry_point=_ImageEnv)
+    gym.register("combou-test/Broken-v0", entry_point=_broken_env)
+    try:
+        with pytest.raises(EnvError, match=r"^env 'combou-test/Image-v0': its observation space is Box\(0, 255, \(8, 8, 3\)"):
+            resolve_env_id("combou-test/Image-v0")
+        with pytest.raises(EnvError, match=r"^env 'combou-test/Broken-v0' cannot be made: ImportError: no physics here$"):
+            env_spec("combou-test/Broken-v0")
+    finally:
+        for k in ("combou-test/Image-v0", "combou-test/Broken-v0"):
+            gym.registry.pop(k, None)
     assert short_name("Hopper-v5") == "hopper" and short_name("Pendulum-v1") == "Pendulum-v1"
     spec = env_spec("Hopper-v5")
     assert (spec.obs_dim, spec.act_dim, spec.action_low, spec.action_high, spec.max_episode_steps) == \
