@@ -161,9 +161,10 @@ def cmd_report(args) -> int:
 
 def cmd_ui(args) -> int:
     from .mlflow_view import base_url, runs_url
-    from .servers import mlflow_ui
+    from .servers import check_bindable, mlflow_ui
     from .tracking import grid_to_browse, mark_stale_runs
 
+    check_bindable(args.host, args.port)  # a busy port or bad address: one line, exit 2, no server spew
     mark_stale_runs()  # a launch killed outright left its runs RUNNING: the UI shows them KILLED
     grid = grid_to_browse(args.name)  # an unknown grid fails here (exit 2), before any server starts
     page = runs_url(base_url(args.host, args.port), grid[1] if grid else None)
@@ -228,8 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     ui = sub.add_parser("ui", help="the MLflow UI on the project's tracking store; prints the URL of a grid's runs")
     ui.add_argument("--name", default=None, help="grid (MLflow experiment) to show (default: the grid launched last)")
     ui.add_argument("--open", action="store_true", help="open the URL in the browser once the server answers")
-    ui.add_argument("--host", default="127.0.0.1")
-    ui.add_argument("--port", type=int, default=5000)
+    ui.add_argument("--host", default="127.0.0.1",
+                    help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 serves every interface)")
+    ui.add_argument("--port", type=int, default=5000, help="port to bind (default 5000)")
     ui.set_defaults(func=cmd_ui)
 
     policycli.register(sub)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import errno
 import os
 import signal
 import socket
@@ -103,6 +104,27 @@ def free_port(host: str = LOOPBACK) -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def check_bindable(host: str, port: int) -> None:
+    """CombouError (exit 2) naming the problem if a server cannot bind `host:port` now: a port out of
+    range, an address not of this machine, a port another process holds. Probed with SO_REUSEADDR, as
+    uvicorn binds, so a port a stopped server left in TIME_WAIT counts as free."""
+    from combou_core.errors import CombouError
+
+    if not 1 <= port <= 65535:
+        raise CombouError(f"--port {port}: must be in 1-65535")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except socket.gaierror as e:
+            raise CombouError(f"--host {host}: not an address ({e.strerror})") from None
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise CombouError(f"port {port} on {host} is in use (another `combou ui` or server?): pass --port "
+                                  f"with a free one") from None
+            raise CombouError(f"cannot bind {host}:{port}: {e.strerror}") from None
 
 
 def _bin(name: str) -> str:

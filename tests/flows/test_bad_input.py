@@ -1,6 +1,7 @@
 """The bad-input catalogue: every mistake a user makes once fails before compute with one line on
 stderr, exit code 2, and nothing written to COMBOU_HOME."""
 
+import socket
 from pathlib import Path
 
 import pytest
@@ -46,6 +47,8 @@ CASES = [
     ("unknown-runner", ["grid", "--runner", "slurm"], "unknown runner 'slurm'"),
     ("stage-without-force", ["stage", "train_dynamics", "--env", "hopper"], "add --force"),
     ("report-without-grid", ["report", "--name", "nothing"], "no MLflow store"),
+    ("ui-port-out-of-range", ["ui", "--port", "99999"], "--port 99999: must be in 1-65535"),
+    ("ui-host-not-an-address", ["ui", "--host", "nohost.invalid"], "--host nohost.invalid: not an address"),
     ("env-override-bad", ["grid", "--set", 'env_overrides={"hopper": {"combo.epochs": -3}}'], "ComboConfig.epochs: must be > 0"),
     ("sweep-unknown-key", ["grid", "--sweep", "data.n_labled=1000,10000"], "--sweep data.n_labled: unknown key 'n_labled'"),
     ("sweep-bad-value", ["grid", "--sweep", "data.n_labeled=1000,lots"], "--sweep data.n_labeled=lots: DataConfig.n_labeled"),
@@ -79,6 +82,14 @@ def _check(argv, message, home, capsys):
 @pytest.mark.parametrize("argv, message", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
 def test_bad_input_fails_fast_and_writes_nothing(argv, message, empty_home, capsys):
     _check(argv, message, empty_home, capsys)
+
+
+def test_ui_on_a_port_in_use(empty_home, capsys):
+    with socket.socket() as held:  # another server's port: refused before the MLflow server starts
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        _check(["ui", "--port", str(port)], f"port {port} on 127.0.0.1 is in use", empty_home, capsys)
 
 
 def test_unparsable_config_file(empty_home, tmp_path, capsys):
