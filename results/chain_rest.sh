@@ -3,11 +3,12 @@
 # and ends here). Every step resumes from cache and checkpoints (a d3rlpy run does not), so rerunning
 # this file continues where it stopped. Two workers: never more jobs than cores (results/README.md).
 # Each line names only the runs not yet in results/ (a fresh store would otherwise make them again).
+# Bash reads a running script through its open file: change this file only by writing a new one and
+# renaming it over this (a new inode), never in place, while a chain runs it.
 cd "$(dirname "$0")/.."
 export STUDY="${STUDY:-$HOME/combou-study}" WORKERS=2
 run() { bash results/run_study.sh "$@"; }
-# Walker2d first: its data serve the ablations' second seed and the model-free baselines.
-STARTS_SEEDS=1 run starts  # U in the batch vs rollouts from U (seed 2 in session 14)
+# Walker2d first: one data set for its four model-free baselines (its ablations, seeds 1-2, are in).
 # Walker2d's four baselines as two one-worker lanes of two runs each: one two-worker launch per
 # variant would leave a core idle for the odd run of each (cql_uds has seeds 0 and 2 in).
 ( BASE_ENVS=walker2d BASE_SEEDS=1 BASE_VARIANTS=cql_uds WORKERS=1 run baselines
