@@ -22,10 +22,14 @@ from .errors import CombouError
 # Short names used on the CLI and in tags.
 ENV_IDS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5"}
 
-# D4RL's reference returns (d4rl/infos.py) for the normalized score.
+# D4RL's reference returns (d4rl/infos.py: REF_MIN_SCORE, REF_MAX_SCORE of its random and expert
+# policies) for the normalized score, for the four locomotion tasks D4RL scores (a user's imported
+# halfcheetah or ant data is scored as D4RL scores it). Any other env is reported in returns.
 REF_RETURNS = {
     "Hopper-v5": (-20.272305, 3234.3),
     "Walker2d-v5": (1.629008, 4592.3),
+    "HalfCheetah-v5": (-280.178953, 12135.0),
+    "Ant-v5": (-325.6, 3879.7),
 }
 
 
@@ -91,6 +95,8 @@ def env_spec(env_id: str) -> EnvSpec:
 
 
 TerminationFn = Callable[["torch.Tensor"], "torch.Tensor"]
+# MuJoCo envs whose step() never sets `terminated` (only the time limit ends an episode).
+NEVER_TERMINATE = ("HalfCheetahEnv", "SwimmerEnv")
 
 
 def _within(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
@@ -107,9 +113,12 @@ def termination_fn(env_id: str) -> TerminationFn:
     name = type(u).__name__
     if name == "InvertedPendulumEnv":  # gymnasium hard-codes |angle| > 0.2 in step()
         return lambda s: ~(torch.isfinite(s).all(-1) & (s[..., 1].abs() <= 0.2))
+    never = lambda s: torch.zeros(s.shape[:-1], dtype=torch.bool, device=s.device)  # noqa: E731
+    if name in NEVER_TERMINATE:
+        return never
     if not getattr(u, "_terminate_when_unhealthy", False) or not hasattr(u, "_healthy_z_range"):
         warnings.warn(f"{env_id}: no healthy parameters known; model rollouts never terminate", stacklevel=2)
-        return lambda s: torch.zeros(s.shape[:-1], dtype=torch.bool, device=s.device)
+        return never
     if not getattr(u, "_exclude_current_positions_from_observation", True):
         raise EnvError(f"{env_id}: termination needs observations without the x position")
     z_lo, z_hi = u._healthy_z_range

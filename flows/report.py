@@ -78,6 +78,7 @@ PAPER = {
 }
 PAPER_NOTES = {("hopper", "cql_uds"): "CQL+UDS, quoted by the paper from Yu et al. 2022 (10k expert + 1M random; no std)"}
 
+RETURN_UNIT = "episode return"
 RUNS_CSV_FIELDS = ("env", "variant", "seed", "final", "best", "final_return", "best_return", "evaluations",
                    "dropped_after_collapse", "final_window", "combo_seconds", "q_push_up_last",
                    "ref_data_return", "mlflow_run_id", "artifact_train_combo", "artifact_train_dynamics",
@@ -137,6 +138,9 @@ class RunRecord:
     """The run's sweep point as tagged: {'data.n_labeled': '1000'} ({} without a sweep)."""
     source: str = ""
     """'' for a run of this MLflow store; the report folder it was read from (`--include`) otherwise."""
+    unit: str = "normalized score"
+    """What `scores` hold: the D4RL normalized score, or RETURN_UNIT for an env without reference returns
+    (`combou_core/envs.py` REF_RETURNS), whose runs log only eval/return."""
     summary: Optional[dict] = None
     """An included run without evaluation rows: its runs.csv numbers (final, best, ...), used as they are."""
     error: str = ""
@@ -296,7 +300,10 @@ def records(tr: Tracker, children) -> list[RunRecord]:
         if not env or not variant:
             continue
         epochs, scores = _history(tr, r.info.run_id, "eval/normalized_score")
-        _, returns = _history(tr, r.info.run_id, "eval/return")
+        ret_epochs, returns = _history(tr, r.info.run_id, "eval/return")
+        unit = RunRecord.unit
+        if not len(scores) and len(returns):  # no D4RL reference returns for this env: report returns
+            epochs, scores, unit = ret_epochs, returns, RETURN_UNIT
         _, epoch_s = _history(tr, r.info.run_id, "time/epoch_s")
         _, eval_s = _history(tr, r.info.run_id, "time/eval_s")
         push_up = _history(tr, r.info.run_id, "q/push_up")
@@ -309,7 +316,7 @@ def records(tr: Tracker, children) -> list[RunRecord]:
         extra.update(content_hashes(store, policy_stage, extra[f"artifact_{policy_stage}"]))
         rec = RunRecord(env, variant, int(seed), r.info.run_id, epochs, scores, returns, window, push_up=push_up,
                         ref_return=float(ref[-1]) if len(ref) else None, extra=extra, sweep=dict(_sweep_tags(r)),
-                        error=r.data.tags.get("combou.error", "") if _diverged(r) else "")
+                        error=r.data.tags.get("combou.error", "") if _diverged(r) else "", unit=unit)
         out.append(rec)
     return sorted(out, key=_order)
 
@@ -353,8 +360,11 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
             if r.env == e and r.point == point:
                 by_v[r.variant].append(r)
         iqm = iqm_interval({v: [r.final for r in rs if not r.diverged] for v, rs in by_v.items()})
-        lines += [f"## {e}" + (f": {point}" if point else ""), "",
-                  "| method | seeds | final | final IQM [95% CI] | best | paper | final per seed |",
+        lines += [f"## {e}" + (f": {point}" if point else ""), ""]
+        if any(r.unit == RETURN_UNIT for rs in by_v.values() for r in rs):
+            lines += [f"Scores on {e} are episode returns, not normalized scores: D4RL has no reference returns "
+                      "for it (`REF_RETURNS` in `combou_core/envs.py`).", ""]
+        lines += ["| method | seeds | final | final IQM [95% CI] | best | paper | final per seed |",
                   "|---|---|---|---|---|---|---|"]
         for v in sorted(by_v, key=variant_order):
             rs = by_v[v]
@@ -436,7 +446,7 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: t
         ref = next((r.ref_return for r in recs if r.env == env and r.ref_return is not None), 0.0)
         ax.set_ylim(top=1.5 * max(max(tops), ref))
     if kind == "curves":
-        ax.set_ylabel("normalized score")
+        ax.set_ylabel(unit_of(recs, env))
         ax.set_title(f"{env}: evaluation during training (smoothed, ± std over seeds)")
     else:
         ref = next((r.ref_return for r in recs if r.env == env and r.ref_return is not None), None)
@@ -450,6 +460,11 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: t
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def unit_of(recs: list[RunRecord], env: str) -> str:
+    """What the scores of `env`'s runs are (RunRecord.unit): returns where any run has no normalized score."""
+    return RETURN_UNIT if any(r.unit == RETURN_UNIT for r in recs if r.env == env) else RunRecord.unit
 
 
 def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run_id: Optional[str] = None,

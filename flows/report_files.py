@@ -25,7 +25,10 @@ _NEEDED = ("env", "variant", "seed", "final", "best", "mlflow_run_id")
 
 
 def write_evals(recs: Iterable, path: Path) -> None:
-    """Every evaluation of every run (RunRecords), all of it, whatever the collapse rule cut."""
+    """Every evaluation of every run (RunRecords), all of it, whatever the collapse rule cut; a run
+    scored in returns (no reference returns for its env) has its normalized_score cells blank."""
+    from .report import RETURN_UNIT
+
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=EVALS_CSV_FIELDS)
         w.writeheader()
@@ -33,7 +36,8 @@ def write_evals(recs: Iterable, path: Path) -> None:
             q = dict(zip(r.push_up[0].tolist(), r.push_up[1].tolist()))
             for e, s, ret in zip(r.epochs.tolist(), r.scores.tolist(), r.returns.tolist()):
                 w.writerow({"env": r.env, "variant": r.variant, "seed": r.seed, "sweep": r.point,
-                            "mlflow_run_id": r.run_id, "epoch": int(e), "normalized_score": s, "return": ret,
+                            "mlflow_run_id": r.run_id, "epoch": int(e), "return": ret,
+                            "normalized_score": "" if r.unit == RETURN_UNIT else s,
                             "q_push_up": q.get(e, "")})
 
 
@@ -61,7 +65,7 @@ def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
     """RunRecords for the runs of each report folder in `dirs` whose (env, variant, seed, sweep point)
     is not in `have` (nor in an earlier folder), each marked with the folder it came from (or, for a
     run that folder had itself included, the folder it first came from)."""
-    from .report import EXTRA_FIELDS, RunRecord, point_label
+    from .report import EXTRA_FIELDS, RETURN_UNIT, RunRecord, point_label
 
     out, seen = [], set(have)
     for d in dirs:
@@ -91,14 +95,18 @@ def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
             q = [(int(e["epoch"]), _num(e, "q_push_up", folder / "evals.csv")) for e in hist if e["q_push_up"] != ""]
             extra = {k: row.get(k, "") for k in EXTRA_FIELDS}
             window = int(_num(row, "final_window", runs_path)) if row.get("final_window") else 10
-            rec = RunRecord(row["env"], row["variant"], seed, row["mlflow_run_id"], epochs,
-                            np.array([_num(e, "normalized_score", folder / "evals.csv") for e in hist]),
-                            np.array([_num(e, "return", folder / "evals.csv") for e in hist]), window,
+            returns = np.array([_num(e, "return", folder / "evals.csv") for e in hist])
+            # an env without reference returns wrote no normalized scores: its scores are the returns
+            unit = RETURN_UNIT if hist and all(e["normalized_score"] == "" for e in hist) else RunRecord.unit
+            scores = returns if unit == RETURN_UNIT else \
+                np.array([_num(e, "normalized_score", folder / "evals.csv") for e in hist])
+            rec = RunRecord(row["env"], row["variant"], seed, row["mlflow_run_id"], epochs, scores, returns, window,
                             push_up=(np.array([e for e, _ in q], dtype=int), np.array([v for _, v in q])),
                             ref_return=_num(row, "ref_data_return", runs_path) if row.get("ref_data_return") else None,
                             extra=extra, sweep=sweep,
                             source=row["source"] if row.get("source") not in (None, "", "store") else str(folder),
-                            error=(row.get("error") or "diverged") if row.get("status") == "diverged" else "")
+                            error=(row.get("error") or "diverged") if row.get("status") == "diverged" else "",
+                            unit=unit)
             if not hist:  # a report from before evals.csv: its numbers, no curve
                 rec.summary = {k: row.get(k, "") for k in ("final", "best", "final_return", "best_return",
                                                            "evaluations", "dropped_after_collapse", "q_push_up_last")}

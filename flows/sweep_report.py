@@ -73,7 +73,8 @@ def overview_markdown(recs, axes: Axes) -> str:
     variants = sorted({r.variant for r in recs}, key=variant_order)
     described = "; ".join(f"`{k}` = " + ", ".join(v) for k, v in axes)
     lines = ["## Sweep: final score at every point", "",
-             f"Axes: {described}. Final normalized score, mean ± std over seeds (seeds in brackets).", ""]
+             f"Axes: {described}. Final score (normalized; the episode return on an env without D4RL reference "
+             "returns), mean ± std over seeds (seeds in brackets).", ""]
     for e in sorted({r.env for r in recs}):
         lines += [f"### {e}", "", "| point | " + " | ".join(v.upper() for v in variants) + " |",
                   "|---|" + "---|" * len(variants)]
@@ -95,6 +96,8 @@ def sweep_figure(recs, env: str, key: str, axes: Axes):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from .report import unit_of  # report imports this module at its top
 
     values = dict(axes)[key]
     others = [k for k, _ in axes if k != key]
@@ -126,7 +129,7 @@ def sweep_figure(recs, env: str, key: str, axes: Axes):
         ax.set_xticks(num, values)
         ax.minorticks_off()
     ax.set_xlabel(key)
-    ax.set_ylabel("final normalized score")
+    ax.set_ylabel(f"final {unit_of(mine, env)}")
     ax.set_title(f"{env}: final score against {key} (mean ± std over seeds)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)

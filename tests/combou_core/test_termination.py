@@ -157,8 +157,12 @@ def test_env_names_specs_and_normalized_scores():
     assert normalized_score("Walker2d-v5", lo) == pytest.approx(0.0)
     assert normalized_score("Walker2d-v5", hi) == pytest.approx(100.0)
     assert normalized_score("X-v0", 5.0, refs=(0.0, 10.0)) == pytest.approx(50.0)
+    assert normalized_score("HalfCheetah-v5", 12135.0) == pytest.approx(100.0)  # D4RL's expert return
+    assert normalized_score("Ant-v5", -325.6) == pytest.approx(0.0)  # and its random one
     with pytest.raises(EnvError, match="no reference returns"):
         normalized_score("InvertedPendulum-v5", 1000.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the locomotion envs have healthy parameters: no warning
         termination_fn("Hopper-v5")
+        never = termination_fn("HalfCheetah-v5")  # never terminates, by design: no warning either
+    assert not bool(never(torch.full((4, 17), float("nan"))).any())

@@ -268,3 +268,38 @@ def test_collapse_rule_cuts_at_the_first_sudden_drop():
     assert CollapseRule(min_best=1000).cut(scores) == 10  # a best below min_best never counts as a collapse
     with pytest.raises(CombouError, match="collapse fraction"):
         CollapseRule(fraction=1.5)
+
+
+def test_report_scores_an_env_without_reference_returns_by_its_returns(home, tmp_path):
+    """InvertedPendulum has no D4RL reference returns: its runs log eval/return only, and the report
+    (table, curves, evals.csv, and a report that includes it) scores them by return, saying so."""
+    import csv
+
+    from flows.report import write_report
+
+    cfg = load_config("smoke", overrides=("data.labeled_source=random",))
+    out = grid(cfg, ["InvertedPendulum-v5"], ["b1"], [0], name="t-pendulum", progress=False)
+    assert not out.failed, [r.error for r in out.failed]
+    tr, runs = _runs("t-pendulum")
+    child = next(r for r in runs if r.data.tags.get("combou.role") == "run")
+    returns = [h.value for h in sorted(tr.client.get_metric_history(child.info.run_id, "eval/return"),
+                                       key=lambda h: h.step)]
+    assert returns and not tr.client.get_metric_history(child.info.run_id, "eval/normalized_score")
+
+    md, pngs = write_report("t-pendulum", out_dir=str(tmp_path / "a"))
+    assert "Scores on InvertedPendulum-v5 are episode returns, not normalized scores" in md
+    row = next(csv.DictReader(open(tmp_path / "a" / "runs.csv")))
+    window = int(row["final_window"])
+    assert float(row["final"]) == pytest.approx(sum(returns[-window:]) / len(returns[-window:]), abs=1e-3)
+    assert float(row["best"]) == pytest.approx(max(returns), abs=1e-3) and row["final"] == row["final_return"]
+    evals = list(csv.DictReader(open(tmp_path / "a" / "evals.csv")))
+    assert [float(e["return"]) for e in evals] == pytest.approx(returns)
+    assert {e["normalized_score"] for e in evals} == {""}  # no normalized score is made up
+    assert tmp_path / "a" / "curves_InvertedPendulum-v5.png" in pngs
+
+    # Read back as `--include` reads an earlier report folder: still scored by return.
+    from flows.report_files import included_records
+
+    (rec,) = included_records([str(tmp_path / "a")], set())
+    assert rec.unit == "episode return" and list(rec.scores) == pytest.approx(returns)
+    assert rec.final == pytest.approx(float(row["final"]), abs=1e-3)
