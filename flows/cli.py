@@ -92,8 +92,8 @@ def _check_home() -> None:
 def _print_outcome(out) -> int:
     print(f"grid {out.name}: {len(out.runs)} run(s) in {out.seconds:.1f} s, MLflow parent run {out.parent_run_id}")
     for r in out.runs:
-        score = r.metrics.get("final/normalized_score")
-        s = f"final/normalized_score {score:.1f}" if score is not None else r.error
+        key = next((k for k in ("final/normalized_score", "final/return") if k in r.metrics), None)
+        s = f"{key} {r.metrics[key]:.1f}" if key else r.error  # final/return: no D4RL reference returns
         point = f" {r.sweep}" if r.sweep else ""
         print(f"  {r.env} {r.variant} seed {r.seed}{point}: {r.status.lower()}  {s}")
     computed = sum(1 for s in out.stages if s["how"] == "computed")

@@ -331,11 +331,12 @@ def compute_evaluate(call, inputs, out, ctx, scratch) -> dict:
     metrics = {f"final_eval/{k.split('/', 1)[1]}": v for k, v in ev.items()}
     scores = [h["eval/normalized_score"] for h in history if "eval/normalized_score" in h]
     returns = [h["eval/return"] for h in history if "eval/return" in h]
+    if returns:  # an env without D4RL reference returns has returns only
+        final_r, best_r = final_and_best(returns, c["final_window"])
+        metrics.update({"final/return": final_r, "best/return": best_r})
     if scores:
         final, best = final_and_best(scores, c["final_window"])
-        final_r, best_r = final_and_best(returns, c["final_window"])
-        metrics.update({"final/normalized_score": final, "best/normalized_score": best,
-                        "final/return": final_r, "best/return": best_r})
+        metrics.update({"final/normalized_score": final, "best/normalized_score": best})
     (out / "eval.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 

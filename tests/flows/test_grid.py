@@ -285,11 +285,14 @@ def test_report_scores_an_env_without_reference_returns_by_its_returns(home, tmp
     returns = [h.value for h in sorted(tr.client.get_metric_history(child.info.run_id, "eval/return"),
                                        key=lambda h: h.step)]
     assert returns and not tr.client.get_metric_history(child.info.run_id, "eval/normalized_score")
+    window = cfg.run.final_window
+    assert child.data.metrics["final/return"] == pytest.approx(sum(returns[-window:]) / len(returns[-window:]))
+    assert child.data.metrics["best/return"] == pytest.approx(max(returns))
 
     md, pngs = write_report("t-pendulum", out_dir=str(tmp_path / "a"))
     assert "Scores on InvertedPendulum-v5 are episode returns, not normalized scores" in md
     row = next(csv.DictReader(open(tmp_path / "a" / "runs.csv")))
-    window = int(row["final_window"])
+    assert int(row["final_window"]) == window
     assert float(row["final"]) == pytest.approx(sum(returns[-window:]) / len(returns[-window:]), abs=1e-3)
     assert float(row["best"]) == pytest.approx(max(returns), abs=1e-3) and row["final"] == row["final_return"]
     evals = list(csv.DictReader(open(tmp_path / "a" / "evals.csv")))
