@@ -19,4 +19,5 @@ BASE_ENVS=hopper BASE_SEEDS="1 2" BASE_VARIANTS="cql_uds cds_uds" run baselines 
 run sweeps
 GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="b2 v1 v2 v3" run grid  # again, for the curves `earlier/` lacks
 run crosscheck  # d3rlpy's hopper UDS seed 1 and walker2d
+run cdstop  # CDS+UDS with the UTDS code's top-fraction rule, seed 0 on both envs
 run report

@@ -3,7 +3,7 @@
 # (finished stages are cache hits, an interrupted COMBO stage resumes from its checkpoint), so a
 # killed machine continues with `bash results/run_study.sh` again.
 #
-#   STUDY=~/combou-study bash results/run_study.sh [pushdown|grid|parity|candidates|stability|crosscheck|baselines|sweeps|report|all]
+#   STUDY=~/combou-study bash results/run_study.sh [pushdown|grid|parity|candidates|stability|crosscheck|baselines|starts|cdstop|sweeps|report|all]
 #   (default all: every step, in that order)
 #
 # It runs from a snapshot of this checkout's HEAD ($STUDY/code-<commit>, one per commit, so steps run at
@@ -129,6 +129,13 @@ if [ "$what" = starts ] || [ "$what" = all ]; then
   combou grid --envs ${STARTS_ENVS:-walker2d} --variants ablations --seeds ${STARTS_SEEDS:-2 1} \
     --profile study --name study --runner process --workers "$WORKERS"
 fi
+if [ "$what" = cdstop ] || [ "$what" = all ]; then
+  # Issue 15: CDS+UDS with the public UTDS code's rule (keep the top tenth of a 10x oversampled U batch
+  # by Q). The paper's percentile rule kept no U row on either env (cds/kept_fraction 0: random-policy
+  # rows never reach the median Q of expert rows), which makes cds_uds CQL on L alone.
+  combou grid --envs ${CDS_ENVS:-hopper walker2d} --variants cds_uds --seeds ${CDS_SEEDS:-0} --profile study \
+    --name study-cds-top --set cds.rule=top_fraction --runner process --workers "$WORKERS"
+fi
 if [ "$what" = sweeps ] || [ "$what" = all ]; then
   # Issue 17: the label budget (n_labeled 10k is the main grid's point) and U's quality (all three U
   # sets at the size of Hopper's medium-replay buffer, 62,000 transitions, so only their quality differs).
@@ -156,5 +163,6 @@ if [ "$what" = report ] || [ "$what" = all ]; then
   report walker-horizon1 walker-horizon1 || true
   report label-budget label-budget || true  # once the sweeps ran
   report u-quality u-quality || true
+  report study-cds-top cds-top || true  # once the cdstop step ran
   [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"
 fi
