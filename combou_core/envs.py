@@ -80,7 +80,8 @@ def env_spec(env_id: str) -> EnvSpec:
     try:
         env = gym.make(env_id)
     except Exception as e:  # noqa: BLE001 - a missing extra (Atari ROMs, box2d) or a broken registration
-        raise EnvError(f"env {env_id!r} cannot be made: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
+        detail = str(e).splitlines()[0] if str(e) else ""
+        raise EnvError(f"env {env_id!r} cannot be made: {type(e).__name__}" + (f": {detail}" if detail else "")) from None
     try:
         obs_space, act_space = env.observation_space, env.action_space
         for what, space in (("observation", obs_space), ("action", act_space)):

@@ -114,12 +114,14 @@ def check_bindable(host: str, port: int) -> None:
 
     if not 1 <= port <= 65535:
         raise CombouError(f"--port {port}: must be in 1-65535")
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    try:  # the family the address needs (127.0.0.1, ::1, a host name)
+        family, _, _, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    except socket.gaierror as e:
+        raise CombouError(f"--host {host}: not an address ({e.strerror})") from None
+    with socket.socket(family, socket.SOCK_STREAM) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            s.bind((host, port))
-        except socket.gaierror as e:
-            raise CombouError(f"--host {host}: not an address ({e.strerror})") from None
+            s.bind(addr)
         except OSError as e:
             if e.errno == errno.EADDRINUSE:
                 raise CombouError(f"port {port} on {host} is in use (another `combou ui` or server?): pass --port "
