@@ -117,6 +117,9 @@ def termination_fn(env_id: str) -> TerminationFn:
     never = lambda s: torch.zeros(s.shape[:-1], dtype=torch.bool, device=s.device)  # noqa: E731
     if name in NEVER_TERMINATE:
         return never
+    if name == "AntEnv":  # gymnasium: isfinite(state).all() and min_z <= z <= max_z, inclusive (obs[0] = z)
+        lo, hi = u._healthy_z_range
+        return lambda s: ~(torch.isfinite(s).all(-1) & (s[..., 0] >= lo) & (s[..., 0] <= hi))
     if not getattr(u, "_terminate_when_unhealthy", False) or not hasattr(u, "_healthy_z_range"):
         warnings.warn(f"{env_id}: no healthy parameters known; model rollouts never terminate", stacklevel=2)
         return never

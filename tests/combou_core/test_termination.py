@@ -89,6 +89,34 @@ def test_termination_agrees_with_gymnasium_at_and_beyond_the_limits(env_id):
     assert bool(termination_fn(env_id)(nan)[0])
 
 
+def test_ant_termination_agrees_with_gymnasium_at_its_inclusive_limits():
+    """Ant's health check is inclusive in z and needs the whole state finite (unlike Hopper's)."""
+    env = gym.make("Ant-v5")
+    u = env.unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    lo, hi = u._healthy_z_range
+    obs, healthy = [], []
+    for i in range(400):
+        qpos = u.init_qpos + rng.normal(0, 0.1, u.model.nq)
+        qvel = rng.normal(0, 1, u.model.nv)
+        kind = i % 4
+        if kind == 1:
+            qpos[2] = rng.choice([lo, hi]) + rng.normal(0, 0.05)  # around both ends
+        elif kind == 2:
+            qpos[2] = rng.choice([lo, hi])  # exactly on them: healthy for Ant
+        elif kind == 3 and i % 8 == 3:
+            qvel[rng.integers(u.model.nv)] = np.nan
+        u.set_state(qpos, qvel)
+        obs.append(u._get_obs())
+        healthy.append(bool(u.is_healthy))
+    env.close()
+    healthy = np.asarray(healthy)
+    assert 50 < (~healthy).sum() < 350
+    pred = termination_fn("Ant-v5")(torch.as_tensor(np.asarray(obs), dtype=torch.float64)).numpy()
+    assert np.array_equal(pred, ~healthy), np.flatnonzero(pred != ~healthy)[:10]
+
+
 def test_hopper_state_range_is_checked():
     fn = termination_fn("Hopper-v5")
     env = gym.make("Hopper-v5")
