@@ -15,7 +15,7 @@ run() { bash results/run_study.sh "$@"; }
   BASE_ENVS=walker2d BASE_SEEDS=2 BASE_VARIANTS=cds_uds WORKERS=1 run baselines ) &
 BASE_ENVS=walker2d BASE_SEEDS="0 1" BASE_VARIANTS=cds_uds WORKERS=1 run baselines
 wait
-BASE_ENVS=hopper BASE_SEEDS="1 2" BASE_VARIANTS="cql_uds cds_uds" run baselines  # seed 0 is in
+BASE_ENVS=hopper BASE_SEEDS="1 2" BASE_VARIANTS=cds_uds run baselines  # seed 0 is in, and cql_uds's three
 run sweeps
 GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="b2 v1 v2 v3" run grid  # again, for the curves `earlier/` lacks
 run crosscheck  # d3rlpy's hopper UDS seed 1 and walker2d
