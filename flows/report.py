@@ -361,7 +361,7 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
                 by_v[r.variant].append(r)
         iqm = iqm_interval({v: [r.final for r in rs if not r.diverged] for v, rs in by_v.items()})
         lines += [f"## {e}" + (f": {point}" if point else ""), ""]
-        if any(r.unit == RETURN_UNIT for rs in by_v.values() for r in rs):
+        if unit_of(recs, e) == RETURN_UNIT:
             lines += [f"Scores on {e} are episode returns, not normalized scores: D4RL has no reference returns "
                       "for it (`REF_RETURNS` in `combou_core/envs.py`).", ""]
         lines += ["| method | seeds | final | final IQM [95% CI] | best | paper | final per seed |",
