@@ -143,16 +143,19 @@ def cmd_stage(args) -> int:
 
 
 def cmd_report(args) -> int:
+    from pipeline.sweep import parse_point
+
     from .report import CollapseRule, write_report
     from .tracking import mark_stale_runs
 
+    include_at = [(parse_point(point), folder) for point, folder in args.include_at]
     mark_stale_runs()  # a launch killed outright left its runs RUNNING
 
     collapse = None
     if args.drop_after_collapse:
         collapse = CollapseRule(tuple(_short(e) for e in args.collapse_envs), args.collapse_fraction,
                                 args.collapse_min_best)
-    md, pngs = write_report(args.name, args.out, collapse=collapse, include=args.include)
+    md, pngs = write_report(args.name, args.out, collapse=collapse, include=args.include, include_at=include_at)
     print(md)
     for p in pngs:
         print(p)
@@ -217,6 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--include", action="append", default=[], metavar="DIR",
                      help="also the runs of an earlier report folder (its runs.csv, evals.csv) that this store "
                           "lacks; repeatable (flows/report_files.py)")
+    rep.add_argument("--include-at", nargs=2, action="append", default=[], metavar=("POINT", "DIR"),
+                     help="also DIR's runs without a sweep point, of this grid's envs, variants and seeds, as runs of the "
+                          "sweep point POINT (KEY=VALUE[,KEY=VALUE]), e.g. --include-at data.n_labeled=10000 "
+                          "results/study: a sweep point that is another grid's default; repeatable")
     rep.add_argument("--drop-after-collapse", action="store_true",
                      help="the paper's Hopper rule: drop evaluations after a sudden collapse (flows/report.py; off by default)")
     rep.add_argument("--collapse-envs", nargs="+", default=["hopper"], help="envs the rule applies to")

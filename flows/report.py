@@ -33,6 +33,8 @@ any other reason (a crash, a kill) are not results and are left out; rerunning t
 
 `--include DIR` adds the runs of an earlier report folder that this store lacks (a study spread
 over machines, or one that outlived its MLflow store; `report_files.py`); the table marks them.
+`--include-at POINT DIR` adds DIR's runs without a sweep point, of the grid's (env, variant, seed)s,
+as runs of the sweep point POINT: a label-budget sweep's 10k point is the main grid's runs.
 
 The collapse rule (`collapse=CollapseRule(...)`, off by default) is the paper's treatment of Hopper:
 "we ignore the data points after the sudden decrease". Written out, for the envs it names: smooth a
@@ -45,6 +47,7 @@ are taken. The table says where it was applied and how many evaluations it dropp
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import re
 import warnings
@@ -462,17 +465,38 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: t
     plt.close(fig)
 
 
+def _check_point(point: dict, definition: Optional[str], name: str) -> None:
+    """An `--include-at` point names the grid's swept keys, so that its runs sit on the grid's axes."""
+    if definition is None:
+        return
+    keys = sorted(json.loads(definition))
+    if sorted(point) != keys:
+        raise CombouError(f"--include-at {point_label(point)}: grid {name!r} sweeps {', '.join(keys)}; "
+                          "give a value for each of them")
+
+
 def unit_of(recs: list[RunRecord], env: str) -> str:
     """What the scores of `env`'s runs are (RunRecord.unit): returns where any run has no normalized score."""
     return RETURN_UNIT if any(r.unit == RETURN_UNIT for r in recs if r.env == env) else RunRecord.unit
 
 
 def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run_id: Optional[str] = None,
-                 collapse: Optional[CollapseRule] = None, include: Sequence[str] = ()):
+                 collapse: Optional[CollapseRule] = None, include: Sequence[str] = (),
+                 include_at: Sequence[tuple[dict, str]] = ()):
     tr, parent, children = collect(name, parent_run_id)
     recs = [r for r in records(tr, children) if len(r.scores) or r.diverged]  # diverged before a first evaluation too
-    if include:  # read before anything is written: `--out` may be one of them
-        recs = sorted(recs + included_records(include, {r.ident for r in recs}), key=_order)
+    definition = tr.client.get_run(parent).data.params.get("sweep")
+    if include or include_at:  # read before anything is written: `--out` may be one of them
+        recs = recs + included_records(include, {r.ident for r in recs})
+        grid_runs = {(r.env, r.variant, str(r.seed)) for r in recs}
+        for point, folder in include_at:
+            _check_point(point, definition, name)
+            got = included_records([folder], {r.ident for r in recs}, at=point, only=grid_runs)
+            if not got:
+                raise CombouError(f"--include-at {point_label(point)} {folder}: no run there without a sweep point, "
+                                  "of this grid's envs, variants and seeds, that the grid lacks")
+            recs += got
+        recs = sorted(recs, key=_order)
     if collapse is not None:  # every run with its evaluations, the store's and the included ones
         for r in recs:
             if r.env in collapse.envs and not r.summary:
@@ -481,7 +505,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
         raise CombouError(f"grid {parent} in {name!r} has no finished runs with evaluations to report")
     out = Path(out_dir) if out_dir else combou_home() / "reports" / name
     out.mkdir(parents=True, exist_ok=True)
-    axes = axes_of(recs, tr.client.get_run(parent).data.params.get("sweep")) if any(r.sweep for r in recs) else []
+    axes = axes_of(recs, definition) if any(r.sweep for r in recs) else []
     md = table_markdown(name, parent, recs, collapse, axes)
     sweep_files: list[Path] = []
     if axes:

@@ -5,7 +5,9 @@ normalized score, return, and q/push_up where that epoch logged one), so that a 
 every number its tables and curves were made from. A study can span machines or outlive an MLflow
 store: `combou report --include DIR` adds DIR's runs that this store does not have, from DIR's
 `runs.csv` and, where it has them, their curves from `evals.csv`. A run in both is taken from the
-store. An included run without evaluation rows keeps its `runs.csv` final and best and has no curve
+store. `combou report --include-at POINT DIR` reads DIR's runs without a sweep point as runs of the
+sweep point POINT (a sweep whose point is another grid's default reuses that grid's runs). An
+included run without evaluation rows keeps its `runs.csv` final and best and has no curve
 (reports written before `evals.csv` existed). Only CSV is read: nothing is unpickled.
 """
 
@@ -13,7 +15,7 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Optional
 
 import numpy as np
 
@@ -61,10 +63,16 @@ def _num(row: dict, key: str, path: Path) -> float:
                           f"({row.get('env')} {row.get('variant')} seed {row.get('seed')})") from None
 
 
-def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
+def included_records(dirs: Iterable[str], have: set[tuple], at: Optional[dict] = None,
+                     only: Optional[set[tuple]] = None) -> list:
     """RunRecords for the runs of each report folder in `dirs` whose (env, variant, seed, sweep point)
     is not in `have` (nor in an earlier folder), each marked with the folder it came from (or, for a
-    run that folder had itself included, the folder it first came from)."""
+    run that folder had itself included, the folder it first came from).
+
+    With `at` (a sweep point, {'data.n_labeled': '10000'}: `--include-at`), only the folder's runs
+    without a sweep point are read, as runs of that point, and with `only` ({(env, variant, seed)})
+    only those the grid has at other points: a sweep point that is another grid's default, such as the
+    main grid's 10k labels in a label-budget sweep, is reused rather than trained again."""
     from .report import EXTRA_FIELDS, RETURN_UNIT, RunRecord, point_label
 
     out, seen = [], set(have)
@@ -80,6 +88,11 @@ def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
                 evals.setdefault((e["env"], e["variant"], e["seed"], e["sweep"], e["mlflow_run_id"]), []).append(e)
         for row in rows:
             sweep = dict(sorted((k.removeprefix("sweep."), v) for k, v in row.items() if k.startswith("sweep.") and v))
+            own_point = point_label(sweep)  # as the folder's evals.csv names the run
+            if at is not None:
+                if sweep or (only is not None and (row["env"], row["variant"], row["seed"]) not in only):
+                    continue
+                sweep = dict(sorted(at.items()))
             try:
                 seed = int(row["seed"])
             except ValueError:
@@ -88,8 +101,7 @@ def included_records(dirs: Iterable[str], have: set[tuple]) -> list:
             if ident in seen:
                 continue
             seen.add(ident)
-            point = point_label(sweep)
-            hist = sorted(evals.get((row["env"], row["variant"], row["seed"], point, row["mlflow_run_id"]), []),
+            hist = sorted(evals.get((row["env"], row["variant"], row["seed"], own_point, row["mlflow_run_id"]), []),
                           key=lambda e: int(e["epoch"]))
             epochs = np.array([int(e["epoch"]) for e in hist], dtype=int)
             q = [(int(e["epoch"]), _num(e, "q_push_up", folder / "evals.csv")) for e in hist if e["q_push_up"] != ""]

@@ -39,8 +39,9 @@ def numeric(values: list[str]) -> Optional[list[float]]:
 
 
 def axes_of(recs, definition: Optional[str]) -> Axes:
-    """The swept keys and their values in the sweep's order: the grid's definition first, then keys
-    and values only older runs of the experiment have (numbers ascending, the rest by name)."""
+    """The swept keys and their values: keys in the grid's definition's order, then keys only older
+    or included runs have; an axis of numbers ascending, any other in the definition's order, then
+    values only older or included runs have, by name."""
     defined: dict = json.loads(definition) if definition else {}
     keys = [k for k in defined if any(k in r.sweep for r in recs)]
     keys += sorted({k for r in recs for k in r.sweep} - set(keys))
@@ -49,10 +50,11 @@ def axes_of(recs, definition: Optional[str]) -> Axes:
         seen = {r.sweep[k] for r in recs if k in r.sweep}
         order = [format_value(v) for v in defined.get(k, []) if format_value(v) in seen]
         rest = sorted(seen - set(order))
-        num = numeric(rest)
+        num = numeric(order + rest)
         if num is not None:
-            rest = [v for _, v in sorted(zip(num, rest))]
-        out.append((k, order + rest))
+            out.append((k, [v for _, v in sorted(zip(num, order + rest))]))
+        else:
+            out.append((k, order + rest))
     return out
 
 

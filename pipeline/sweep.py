@@ -151,16 +151,16 @@ class Sweep:
         last = [k.rsplit(".", 1)[-1] for k, _ in self.axes]
         return tuple(s if last.count(s) == 1 else k for s, (k, _) in zip(last, self.axes))
 
-    def points(self, base: PipelineConfig) -> list[SweepPoint]:
+    def points(self, base: PipelineConfig, flag: str = "--sweep") -> list[SweepPoint]:
         """Every point's config, validated (for each env of `env_overrides` too); the first bad one
-        raises a ConfigError naming its key and value."""
+        raises a ConfigError naming `flag`, its key and value."""
         if not self.axes:
             return [SweepPoint((), base)]
         short = self.short_names()
         out, seen = [], {}
         for combo in itertools.product(*(vals for _, vals in self.axes)):
             values = tuple((k, v) for (k, _), v in zip(self.axes, combo))
-            cfg = _point_config(base, values)
+            cfg = _point_config(base, values, flag)
             ident = json.dumps(cfg.to_dict(), sort_keys=True, default=str)
             if ident in seen:
                 raise ConfigError(f"--sweep: points {seen[ident]} and {_describe(values)} are the same config")
@@ -173,32 +173,32 @@ def _describe(values) -> str:
     return ", ".join(f"{k}={format_value(v)}" for k, v in values)
 
 
-def _point_config(base: PipelineConfig, values: tuple[tuple[str, Any], ...]) -> PipelineConfig:
+def _point_config(base: PipelineConfig, values: tuple[tuple[str, Any], ...], flag: str = "--sweep") -> PipelineConfig:
     d = base.to_dict()
     for key, v in values:
-        set_for_every_env(d, key, v, flag="--sweep")
+        set_for_every_env(d, key, v, flag=flag)
     try:
         cfg = _build(d)
         for env in cfg.env_overrides:
             cfg.for_env(env)
     except ConfigError as e:
-        raise ConfigError(f"--sweep {_describe(values)}: {e}") from None
+        raise ConfigError(f"{flag} {_describe(values)}: {e}") from None
     return cfg
 
 
-def build_sweep(axes: list[tuple[str, list[Any]]]) -> Sweep:
+def build_sweep(axes: list[tuple[str, list[Any]]], flag: str = "--sweep") -> Sweep:
     """Axes in order (a later one for the same key replaces the earlier: `--sweep` over a file's
     `[sweep]`), checked for keys that cannot be swept and values that repeat."""
     merged: dict[str, tuple[Any, ...]] = {}
     for key, values in axes:
         if key in NOT_IN_KEYS:
-            raise ConfigError(f"--sweep {key}: it changes speed, not the experiment (it is in no artifact key)")
+            raise ConfigError(f"{flag} {key}: it changes speed, not the experiment (it is in no artifact key)")
         if key == "profile" or key.startswith("env_overrides"):
-            raise ConfigError(f"--sweep {key}: not a sweepable setting (sweep the setting itself, e.g. combo.rollout.horizon)")
+            raise ConfigError(f"{flag} {key}: not a sweepable setting (sweep the setting itself, e.g. combo.rollout.horizon)")
         coerced = tuple(_coerce(key, v) for v in values)
         reps = {format_value(v) for v in coerced if sum(format_value(w) == format_value(v) for w in coerced) > 1}
         if reps:
-            raise ConfigError(f"--sweep {key}: value {sorted(reps)[0]} given twice")
+            raise ConfigError(f"{flag} {key}: value {sorted(reps)[0]} given twice")
         merged.pop(key, None)
         merged[key] = coerced
     return Sweep(tuple(merged.items()))
@@ -211,6 +211,23 @@ def load_sweep(files: tuple[str, ...] = (), sweeps: tuple[str, ...] = ()) -> Swe
         axes += sweep_table(Path(f))
     axes += [parse_sweep_arg(s) for s in sweeps]
     return build_sweep(axes)
+
+
+def parse_point(text: str, flag: str = "--include-at") -> dict[str, str]:
+    """One sweep point, 'data.n_labeled=10000' (several: 'KEY=V,KEY=V'), as runs are tagged with it
+    ({'data.n_labeled': '10000'}); each key and value checked as a sweep's are."""
+    axes: list[tuple[str, list[Any]]] = []
+    for item in split_values(text):
+        key, eq, value = (s.strip() for s in item.partition("="))
+        if not eq or not key or not value:
+            raise ConfigError(f"{flag} {text!r}: expected KEY=VALUE (several: KEY=VALUE,KEY=VALUE), "
+                              "e.g. data.n_labeled=10000")
+        if any(k == key for k, _ in axes):
+            raise ConfigError(f"{flag} {text!r}: {key} given twice")
+        axes.append((key, [parse_value(value)]))
+    sweep = build_sweep(axes, flag)
+    sweep.points(PipelineConfig(), flag)  # every key a setting, every value valid for it
+    return {k: format_value(vals[0]) for k, vals in sweep.axes}
 
 
 def parse_tag_value(text: Optional[str]) -> Any:

@@ -137,10 +137,12 @@ if [ "$what" = cdstop ] || [ "$what" = all ]; then
     --name study-cds-top --set cds.rule=top_fraction --runner process --workers "$WORKERS"
 fi
 if [ "$what" = sweeps ] || [ "$what" = all ]; then
-  # Issue 17: the label budget (n_labeled 10k is the main grid's point) and U's quality (all three U
-  # sets at the size of Hopper's medium-replay buffer, 62,000 transitions, so only their quality differs).
+  # Issue 17: the label budget and U's quality (all three U sets at the size of Hopper's medium-replay
+  # buffer, 62,000 transitions, so only their quality differs). n_labeled 10k is the main grid's point,
+  # the same keys: its runs are in results/study, and the report adds them as that point
+  # (`--include-at data.n_labeled=10000 results/study`) rather than a store without them making them again.
   combou grid --envs hopper --variants b1 v3 --seeds 0 1 --profile study --name label-budget \
-    --sweep data.n_labeled=1000,10000,100000 --runner process --workers "$WORKERS"
+    --sweep data.n_labeled=1000,100000 --runner process --workers "$WORKERS"
   combou grid --envs hopper --variants b1 v3 --seeds 0 1 --profile study --name u-quality \
     --set data.n_unlabeled=62000 --sweep data.unlabeled_source=random,medium,medium-replay \
     --runner process --workers "$WORKERS"
@@ -149,19 +151,20 @@ if [ "$what" = report ] || [ "$what" = all ]; then
   # Each report keeps the runs already committed that this store lacks: --include of its own folder
   # and of results/earlier/ (the reports of sessions 5-7's store, gone with that machine; session 8
   # began on a fresh one). The paths are the snapshot's, that is, what is committed.
-  report() {  # GRID_NAME RESULTS_DIR
+  report() {  # GRID_NAME RESULTS_DIR [more `combou report` arguments]
     local args=() d
     for d in "results/$2" "results/earlier/$2"; do
       if [ -f "$d/runs.csv" ]; then args+=(--include "$d"); fi
     done
-    combou report --name "$1" --out "$ROOT/results/$2" "${args[@]}"
+    combou report --name "$1" --out "$ROOT/results/$2" "${args[@]}" "${@:3}"
   }
   report study study
   report study-pushdown-variant pushdown-variant || true  # once this store has that grid
   report study-bf16 bf16-parity || true  # once the parity step ran
   report study-candidates candidates || true
   report walker-horizon1 walker-horizon1 || true
-  report label-budget label-budget || true  # once the sweeps ran
+  # once the sweeps ran; the 10k point is the main grid's hopper b1 and v3 (same keys)
+  report label-budget label-budget --include-at data.n_labeled=10000 results/study || true
   report u-quality u-quality || true
   report study-cds-top cds-top || true  # once the cdstop step ran
   [ -f "$STUDY/crosscheck.csv" ] && cp "$STUDY/crosscheck.csv" "$ROOT/results/crosscheck.csv"

@@ -119,3 +119,55 @@ def test_the_report_plots_final_score_against_the_swept_value(cql_grid, n_grid, 
         assert f"## hopper: {key}=" in table and "## Sweep: final score at every point" in table
         runs_csv = list(csv.DictReader(open(out / "runs.csv")))
         assert sum(bool(r[f"sweep.{key}"]) for r in runs_csv) == 4  # (t-sweep-cql also has one unswept run)
+
+
+def test_a_sweep_report_takes_another_grids_runs_as_one_of_its_points(n_grid, tmp_path, capsys):
+    from flows.cli import main
+
+    own = tmp_path / "own"
+    write_report("t-sweep-n", str(own))
+    rows = list(csv.DictReader(open(own / "runs.csv")))
+    evals = list(csv.DictReader(open(own / "evals.csv")))
+    # A grid without a sweep, as a report folder: the 500-label runs with their sweep cells blank, as if
+    # that grid ran n_labeled 1000 by default; a b2 run and a seed-5 run (a variant and a seed this sweep
+    # lacks); and a run of another sweep (a sweep cell set), which is not a run of the default.
+    main_grid = tmp_path / "main"
+    main_grid.mkdir()
+    base = [r for r in rows if r["sweep.data.n_labeled"] == "500"]
+    assert sorted(r["variant"] for r in base) == ["b1", "v3"]
+    with open(main_grid / "runs.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows({**r, "sweep.data.n_labeled": ""} for r in base)
+        w.writerow({**base[0], "variant": "b2", "sweep.data.n_labeled": ""})
+        w.writerow({**base[0], "seed": "5", "sweep.data.n_labeled": ""})
+        w.writerow({**base[0], "seed": "9", "sweep.data.n_labeled": "7"})
+    with open(main_grid / "evals.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(evals[0]))
+        w.writeheader()
+        w.writerows({**e, "sweep": ""} for e in evals if e["sweep"] == "data.n_labeled=500")
+
+    out = tmp_path / "with-default"
+    assert main(["report", "--name", "t-sweep-n", "--out", str(out),
+                 "--include-at", "data.n_labeled=1000", str(main_grid)]) == 0
+    got = list(csv.DictReader(open(out / "sweep_hopper.csv")))
+    assert [(r["variant"], r["sweep.data.n_labeled"]) for r in got] == [
+        (v, n) for n in ("500", "1000", "5000") for v in ("b1", "v3")]  # numeric order, not the definition's
+    at = {r["variant"]: r for r in got if r["sweep.data.n_labeled"] == "1000"}
+    for r in base:  # the included runs' finals, recomputed from their evaluation rows (curves kept)
+        assert float(at[r["variant"]]["final_mean"]) == pytest.approx(float(r["final"]), abs=1e-3)
+    runs_csv = list(csv.DictReader(open(out / "runs.csv")))
+    included = [r for r in runs_csv if r["source"] == str(main_grid)]
+    assert sorted((r["variant"], r["sweep.data.n_labeled"]) for r in included) == [("b1", "1000"), ("v3", "1000")]
+    assert len([e for e in csv.DictReader(open(out / "evals.csv")) if e["sweep"] == "data.n_labeled=1000"]) == len(
+        [e for e in evals if e["sweep"] == "data.n_labeled=500"])
+
+    capsys.readouterr()
+    for point, message in (("combo.cql_weight=2", "grid 't-sweep-n' sweeps data.n_labeled; give a value for each"),
+                           ("data.n_labeled=500", "no run there without a sweep point, of this grid's envs, variants "
+                                                  "and seeds, that the grid lacks")):
+        bad = tmp_path / f"bad-{point}"
+        assert main(["report", "--name", "t-sweep-n", "--out", str(bad), "--include-at", point, str(main_grid)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err and message in err, err
+        assert not bad.exists()
