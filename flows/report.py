@@ -491,11 +491,12 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
         grid_runs = {(r.env, r.variant, str(r.seed)) for r in recs}
         for point, folder in include_at:
             _check_point(point, definition, name)
-            got = included_records([folder], {r.ident for r in recs}, at=point, only=grid_runs)
+            got = included_records([folder], set(), at=point, only=grid_runs)
             if not got:
                 raise CombouError(f"--include-at {point_label(point)} {folder}: no run there without a sweep point, "
-                                  "of this grid's envs, variants and seeds, that the grid lacks")
-            recs += got
+                                  "of this grid's envs, variants and seeds")
+            have = {r.ident for r in recs}  # the store's run of that point, or the report's own folder's copy
+            recs += [r for r in got if r.ident not in have]
         recs = sorted(recs, key=_order)
     if collapse is not None:  # every run with its evaluations, the store's and the included ones
         for r in recs:

@@ -162,12 +162,24 @@ def test_a_sweep_report_takes_another_grids_runs_as_one_of_its_points(n_grid, tm
     assert len([e for e in csv.DictReader(open(out / "evals.csv")) if e["sweep"] == "data.n_labeled=1000"]) == len(
         [e for e in evals if e["sweep"] == "data.n_labeled=500"])
 
+    # Again over its own folder, as results/run_study.sh keeps a report: the same runs, none twice.
+    before = (out / "runs.csv").read_text()
+    assert main(["report", "--name", "t-sweep-n", "--out", str(out), "--include", str(out),
+                 "--include-at", "data.n_labeled=1000", str(main_grid)]) == 0
+    assert (out / "runs.csv").read_text() == before
+
+    others = tmp_path / "others"  # only runs this sweep has no (env, variant, seed) for
+    others.mkdir()
+    with open(others / "runs.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerow({**base[0], "variant": "b2", "sweep.data.n_labeled": ""})
     capsys.readouterr()
-    for point, message in (("combo.cql_weight=2", "grid 't-sweep-n' sweeps data.n_labeled; give a value for each"),
-                           ("data.n_labeled=500", "no run there without a sweep point, of this grid's envs, variants "
-                                                  "and seeds, that the grid lacks")):
+    for point, folder, message in (
+            ("combo.cql_weight=2", main_grid, "grid 't-sweep-n' sweeps data.n_labeled; give a value for each"),
+            ("data.n_labeled=1000", others, "no run there without a sweep point, of this grid's envs, variants and seeds")):
         bad = tmp_path / f"bad-{point}"
-        assert main(["report", "--name", "t-sweep-n", "--out", str(bad), "--include-at", point, str(main_grid)]) == 2
+        assert main(["report", "--name", "t-sweep-n", "--out", str(bad), "--include-at", point, str(folder)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and "\n" not in err and message in err, err
         assert not bad.exists()
