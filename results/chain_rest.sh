@@ -9,17 +9,16 @@
 cd "$(dirname "$0")/.."
 export STUDY="${STUDY:-$HOME/combou-study}" WORKERS=1
 run() { bash results/run_study.sh "$@"; }
-# Lane 1: hopper cds_uds seed 1 (seed 0 is in), then the runs that finish the cross-checks and the
-# CDS rule comparison. A d3rlpy run (~1 h) does not resume: it starts early in a session.
-( BASE_ENVS=hopper BASE_SEEDS=1 BASE_VARIANTS=cds_uds run baselines
-  CROSS_ENVS=hopper CROSS_VARIANTS=uds run crosscheck  # d3rlpy's hopper UDS seed 1; the rest is in
+# Lane 1 (~8 h): the last cross-check of hopper, the CDS rule comparison, then the U-quality sweep.
+# A d3rlpy run (~1 h) does not resume: it starts early in a session.
+( CROSS_ENVS=hopper CROSS_VARIANTS=uds run crosscheck  # d3rlpy's hopper UDS seed 1; the rest is in
   run cdstop  # CDS+UDS with the UTDS code's top-fraction rule, seed 0 on both envs
-  CROSS_ENVS=walker2d run crosscheck  # d3rlpy's walker2d b1 and UDS, seeds 0-1 (BC's rows are in)
-  GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="b2 v1" run grid  # again, for the curves `earlier/` lacks
+  SWEEPS=u-quality run sweeps  # issue 17: 12 runs, with their data and models
 ) &
-# Lane 2: hopper cds_uds seed 2, then the sweeps (issue 17: 20 runs and their data and models).
-BASE_ENVS=hopper BASE_SEEDS=2 BASE_VARIANTS=cds_uds run baselines
-run sweeps
-GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="v2 v3" run grid
+# Lane 2 (~10 h): the label-budget sweep (8 runs; its 10k point is the main grid's), hopper seed 0's
+# b2-v3 again for the curves `earlier/` lacks (4), then d3rlpy's walker2d b1 and UDS, seeds 0-1.
+SWEEPS=label-budget run sweeps
+GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="b2 v1 v2 v3" run grid
+CROSS_ENVS=walker2d run crosscheck  # BC's rows are in
 wait
 run report

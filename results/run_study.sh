@@ -141,11 +141,16 @@ if [ "$what" = sweeps ] || [ "$what" = all ]; then
   # buffer, 62,000 transitions, so only their quality differs). n_labeled 10k is the main grid's point,
   # the same keys: its runs are in results/study, and the report adds them as that point
   # (`--include-at data.n_labeled=10000 results/study`) rather than a store without them making them again.
-  combou grid --envs hopper --variants b1 v3 --seeds 0 1 --profile study --name label-budget \
-    --sweep data.n_labeled=1000,100000 --runner process --workers "$WORKERS"
-  combou grid --envs hopper --variants b1 v3 --seeds 0 1 --profile study --name u-quality \
-    --set data.n_unlabeled=62000 --sweep data.unlabeled_source=random,medium,medium-replay \
-    --runner process --workers "$WORKERS"
+  # SWEEPS picks one of the two (two lanes of one worker each run one each).
+  case " ${SWEEPS:-label-budget u-quality} " in *" label-budget "*)
+    combou grid --envs hopper --variants b1 v3 --seeds 0 1 --profile study --name label-budget \
+      --sweep data.n_labeled=1000,100000 --runner process --workers "$WORKERS" ;;
+  esac
+  case " ${SWEEPS:-label-budget u-quality} " in *" u-quality "*)
+    combou grid --envs hopper --variants b1 v3 --seeds 0 1 --profile study --name u-quality \
+      --set data.n_unlabeled=62000 --sweep data.unlabeled_source=random,medium,medium-replay \
+      --runner process --workers "$WORKERS" ;;
+  esac
 fi
 if [ "$what" = report ] || [ "$what" = all ]; then
   # Each report keeps the runs already committed that this store lacks: --include of its own folder
