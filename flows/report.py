@@ -488,6 +488,9 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
     definition = tr.client.get_run(parent).data.params.get("sweep")
     if include or include_at:  # read before anything is written: `--out` may be one of them
         recs = recs + included_records(include, {r.ident for r in recs})
+        if include_at and not recs:
+            raise CombouError(f"grid {parent} in {name!r} has no finished runs with evaluations to report: "
+                              "--include-at adds a point to the grid's own runs")
         grid_runs = {(r.env, r.variant, str(r.seed)) for r in recs}
         for point, folder in include_at:
             _check_point(point, definition, name)

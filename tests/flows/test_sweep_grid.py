@@ -183,3 +183,11 @@ def test_a_sweep_report_takes_another_grids_runs_as_one_of_its_points(n_grid, tm
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and "\n" not in err and message in err, err
         assert not bad.exists()
+    # a sweep launched but with no run finished yet: the grid's state, not the folder's, is the error
+    tr = Tracker("t-sweep-none")
+    tr.client.create_run(tr.experiment_id, tags={"combou.role": "grid"})
+    assert main(["report", "--name", "t-sweep-none", "--out", str(tmp_path / "none"), "--include-at",
+                 "data.n_labeled=1000", str(main_grid)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "in 't-sweep-none' has no finished runs with evaluations to report: --include-at adds a point" in err, err
+    assert not (tmp_path / "none").exists()
