@@ -47,7 +47,6 @@ are taken. The table says where it was applied and how many evaluations it dropp
 from __future__ import annotations
 
 import csv
-import json
 import logging
 import re
 import warnings
@@ -64,7 +63,7 @@ from combou_core.variants import VARIANTS
 from pipeline.store import ArtifactStore, combou_home
 
 from .report_files import included_records, write_evals
-from .sweep_report import axes_of, variant_order, write_sweep
+from .sweep_report import axes_of, check_point, variant_order, write_sweep
 from .sweep_report import points as sweep_points
 from .tracking import Tracker, tracking_uri
 
@@ -465,16 +464,6 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: t
     plt.close(fig)
 
 
-def _check_point(point: dict, definition: Optional[str], name: str) -> None:
-    """An `--include-at` point names the grid's swept keys, so that its runs sit on the grid's axes."""
-    if definition is None:
-        return
-    keys = sorted(json.loads(definition))
-    if sorted(point) != keys:
-        raise CombouError(f"--include-at {point_label(point)}: grid {name!r} sweeps {', '.join(keys)}; "
-                          "give a value for each of them")
-
-
 def unit_of(recs: list[RunRecord], env: str) -> str:
     """What the scores of `env`'s runs are (RunRecord.unit): returns where any run has no normalized score."""
     return RETURN_UNIT if any(r.unit == RETURN_UNIT for r in recs if r.env == env) else RunRecord.unit
@@ -493,7 +482,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
                               "--include-at adds a point to the grid's own runs")
         grid_runs = {(r.env, r.variant, str(r.seed)) for r in recs}
         for point, folder in include_at:
-            _check_point(point, definition, name)
+            check_point(point, definition, name)
             got = included_records([folder], set(), at=point, only=grid_runs)
             if not got:
                 raise CombouError(f"--include-at {point_label(point)} {folder}: no run there without a sweep point, "

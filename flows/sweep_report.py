@@ -16,6 +16,7 @@ from typing import Optional
 
 import numpy as np
 
+from combou_core.errors import CombouError
 from combou_core.variants import VARIANTS
 from pipeline.sweep import format_value, parse_tag_value
 
@@ -50,12 +51,22 @@ def axes_of(recs, definition: Optional[str]) -> Axes:
         seen = {r.sweep[k] for r in recs if k in r.sweep}
         order = [format_value(v) for v in defined.get(k, []) if format_value(v) in seen]
         rest = sorted(seen - set(order))
-        num = numeric(order + rest)
-        if num is not None:
-            out.append((k, [v for _, v in sorted(zip(num, order + rest))]))
-        else:
-            out.append((k, order + rest))
+        values = order + rest
+        num = numeric(values)
+        out.append((k, [v for _, v in sorted(zip(num, values))] if num is not None else values))
     return out
+
+
+def check_point(point: dict, definition: Optional[str], name: str) -> None:
+    """An `--include-at` point names the grid's swept keys, so that its runs sit on the grid's axes."""
+    from .report import point_label  # report imports this module at its top
+
+    if definition is None:
+        return
+    keys = sorted(json.loads(definition))
+    if sorted(point) != keys:
+        raise CombouError(f"--include-at {point_label(point)}: grid {name!r} sweeps {', '.join(keys)}; "
+                          "give a value for each of them")
 
 
 def points(recs, axes: Axes) -> list[str]:
