@@ -99,15 +99,16 @@ if [ "$what" = crosscheck ] || [ "$what" = all ]; then
   [ -f "$STUDY/crosscheck.csv" ] || cp results/crosscheck.csv "$STUDY/crosscheck.csv"
   have() { grep -q "^$1,$2,$3,$4," "$STUDY/crosscheck.csv" 2>/dev/null; }
   bash "$ROOT/bench/setup_d3rlpy.sh"
-  for env in ${CROSS_ENVS:-hopper walker2d}; do  # CROSS_ENVS / CROSS_VARIANTS pick a part of it
+  for env in ${CROSS_ENVS:-hopper walker2d}; do  # CROSS_ENVS / CROSS_SEEDS / CROSS_VARIANTS pick a part of it
     for seed in 0 1 2; do
       have bc_mse $env L $seed || nice -n 10 "$PY" bench/crosscheck.py bc --env $env --seeds $seed --steps 100000 \
         --make-split --out "$STUDY/crosscheck.csv"
     done
-    for seed in 0 1; do
+    for seed in ${CROSS_SEEDS:-0 1}; do
       for v in ${CROSS_VARIANTS:-b1 uds}; do  # a d3rlpy run does not resume: pick what fits the time left
+        # --make-split: a fresh store has no split yet (two of these at once: one makes it, one waits)
         have d3rlpy_combo $env $v $seed || nice -n 10 "$PY" bench/crosscheck.py d3rlpy --env $env --seeds $seed \
-          --variants $v --steps 100000 --out "$STUDY/crosscheck.csv"
+          --variants $v --steps 100000 --make-split --out "$STUDY/crosscheck.csv"
       done
     done
   done
@@ -141,15 +142,17 @@ if [ "$what" = sweeps ] || [ "$what" = all ]; then
   # buffer, 62,000 transitions, so only their quality differs). n_labeled 10k is the main grid's point,
   # the same keys: its runs are in results/study, and the report adds them as that point
   # (`--include-at data.n_labeled=10000 results/study`) rather than a store without them making them again.
-  # SWEEPS picks one of the two (two lanes of one worker each run one each).
+  # SWEEPS picks one of the two (two lanes of one worker each run one each); SWEEP_VARIANTS,
+  # SWEEP_SEEDS, LB_POINTS and UQ_POINTS pick a part (a fresh store runs only what results/ lacks:
+  # the report keeps the committed runs through --include, and a sweep's grids share one experiment).
   case " ${SWEEPS:-label-budget u-quality} " in *" label-budget "*)
-    combou grid --envs hopper --variants b1 v3 --seeds 0 1 --profile study --name label-budget \
-      --sweep data.n_labeled=1000,100000 --runner process --workers "$WORKERS" ;;
+    combou grid --envs hopper --variants ${SWEEP_VARIANTS:-b1 v3} --seeds ${SWEEP_SEEDS:-0 1} --profile study \
+      --name label-budget --sweep data.n_labeled=${LB_POINTS:-1000,100000} --runner process --workers "$WORKERS" ;;
   esac
   case " ${SWEEPS:-label-budget u-quality} " in *" u-quality "*)
-    combou grid --envs hopper --variants b1 v3 --seeds 0 1 --profile study --name u-quality \
-      --set data.n_unlabeled=62000 --sweep data.unlabeled_source=random,medium,medium-replay \
-      --runner process --workers "$WORKERS" ;;
+    combou grid --envs hopper --variants ${SWEEP_VARIANTS:-b1 v3} --seeds ${SWEEP_SEEDS:-0 1} --profile study \
+      --name u-quality --set data.n_unlabeled=62000 \
+      --sweep data.unlabeled_source=${UQ_POINTS:-random,medium,medium-replay} --runner process --workers "$WORKERS" ;;
   esac
 fi
 if [ "$what" = report ] || [ "$what" = all ]; then
