@@ -32,7 +32,7 @@ Runs in the project's venv. Subcommands:
 
 Data: by default the `split` artifact that the project's planner gives for `--profile` (default
 study) and each `--env`, in the store at COMBOU_HOME (or --home):
-`plan_run(cfg, env, VARIANTS["b1"], 0, store)["split"].key` -> artifacts/split/<key>/{L,U}.h5. The
+`plan_run(cfg, env, VARIANTS["v2"], 0, store)["split"].key` -> artifacts/split/<key>/{L,U}.h5. The
 store is only read (--make-split computes a missing split, and its datasets, with the project's own
 stages; it writes to the store). `--split-dir DIR` uses any split artifact directory instead.
 
@@ -93,7 +93,8 @@ def locate_split(env: str, profile: str, overrides: list[str], home: str | None,
 
     cfg = load_config(profile, overrides=tuple(overrides))
     store = ArtifactStore(Path(home).expanduser() if home else None)
-    call = plan_run(cfg, env, VARIANTS["b1"], 0, store)["split"]
+    # v2's (UDS) split: L and U. b1's holds L alone (it reads no U), the same L as v2's.
+    call = plan_run(cfg, env, VARIANTS["v2"], 0, store)["split"]
     d = store.entry_dir("split", call.key)
     if not _complete(d) and make:
         from pipeline.stages import StageContext, run_plan

@@ -157,8 +157,16 @@ class VariantSpec:
         return "model" in self.batch_fractions
 
     @property
+    def policy_reads_unlabeled(self) -> bool:
+        """Whether the policy stage reads U's rows: as critic-batch rows (they have rewards then, zero
+        or predicted) or as rollout starts. The push sources are batch sources."""
+        return self.u_rewards != "none" or "U" in self.batch_fractions or "U" in self.rollout_starts
+
+    @property
     def uses_unlabeled(self) -> bool:
-        return "U" in self.dynamics_data or "U" in self.batch_fractions
+        """Whether any stage of the run reads U. One that does not (b1, cql, bc) is planned on a split
+        of L alone: U's source and size are in none of its keys (pipeline/stages.py, plan_run)."""
+        return self.policy_reads_unlabeled or "U" in self.dynamics_data or "U" in self.reward_data
 
     def to_dict(self) -> dict:
         """The routing as plain data (it enters train_combo's artifact key). Columns added after the

@@ -31,7 +31,7 @@ from combou_core.envs import short_name  # noqa: E402
 from combou_core.errors import CombouError  # noqa: E402
 from combou_core.variants import VARIANTS, VariantSpec, family  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
-from pipeline.stages import (POLICY_STAGES, TRAINING_STAGES, StageCall, StageContext, plan_calls,  # noqa: E402
+from pipeline.stages import (POLICY_STAGES, TRAINING_STAGES, StageCall, StageContext, calls_of, plan_calls,  # noqa: E402
                              plan_run, policy_call, run_stage, stage_precision)
 from pipeline.sweep import Sweep, SweepPoint  # noqa: E402
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
@@ -191,7 +191,7 @@ def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: b
     for (env, variant, seed, _), calls in plans.items():
         if any(scope.get(k) not in (None, v) for k, v in (("env", env), ("variant", variant), ("seed", seed))):
             continue
-        keys |= {calls[s].key for s in stages if s in calls}
+        keys |= {k for s in stages for k in calls_of(calls, s)}
     if downstream and keys:
         changed = True
         while changed:
@@ -401,9 +401,7 @@ def rerun_stages(cfg: PipelineConfig, envs: list[str], variants: list[str], seed
     for e in envs:
         for v in variants:
             for s in seeds:
-                calls = plan_run(cfg, e, VARIANTS[v], s, store)
-                if stage in calls:
-                    targets[calls[stage].key] = calls[stage]
+                targets.update(calls_of(plan_run(cfg, e, VARIANTS[v], s, store), stage))
     if targets and stage == "render":
         _require_gl()
     if not targets:

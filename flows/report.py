@@ -277,20 +277,39 @@ def _history(tr: Tracker, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray
     return np.array([m.step for m in hist]), np.array([m.value for m in hist], dtype=float)
 
 
+_INPUT_STAGES = {"split": "split", "dynamics": "train_dynamics", "reward": "train_reward", "labels": "label_unlabeled"}
+"""A manifest's input names and the stages they are artifacts of."""
+
+
 def content_hashes(store: ArtifactStore, policy_stage: str, policy_key: str) -> dict[str, str]:
     """The first 16 hex digits of the sha256 of a run's policy.pt and of the L.h5 and U.h5 it was trained
-    from, read from the manifests in `store` (blank where the store lacks the artifact). Keys hash
-    configs; these say whether two runs of one key also computed the same numbers."""
+    from, read from the manifests in `store` (blank where the store lacks the artifact, and U's where
+    the run read no U). The policy's own split may hold L alone (v1 reads U only through its model),
+    so U is looked for in every split the run's artifacts came from. Keys hash configs; these say
+    whether two runs of one key also computed the same numbers."""
     out = dict.fromkeys(CONTENT_FIELDS, "")
     pol = store.get(policy_stage, policy_key, verify=False) if policy_key else None
     if pol is None:
         return out
     out["sha256_policy"] = pol.manifest["files"].get("policy.pt", {}).get("sha256", "")[:16]
-    split_key = pol.manifest.get("inputs", {}).get("split")
-    split = store.get("split", split_key, verify=False) if split_key else None
-    if split is not None:
-        for name in ("L", "U"):
-            out[f"sha256_{name}"] = split.manifest["files"].get(f"{name}.h5", {}).get("sha256", "")[:16]
+    todo, seen = [pol], set()
+    while todo:
+        art = todo.pop()
+        for name, key in art.manifest.get("inputs", {}).items():
+            stage = _INPUT_STAGES.get(name)
+            if stage is None or (stage, key) in seen:
+                continue
+            seen.add((stage, key))
+            a = store.get(stage, key, verify=False)
+            if a is None:
+                continue
+            if stage == "split":
+                for f in ("L", "U"):
+                    sha = a.manifest["files"].get(f"{f}.h5", {}).get("sha256", "")[:16]
+                    if sha and (f == "U" or art is pol):  # L: the policy's own split's
+                        out[f"sha256_{f}"] = sha
+            else:
+                todo.append(a)
     return out
 
 

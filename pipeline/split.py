@@ -12,6 +12,19 @@ from dataclasses import replace
 from pipeline.dataset import DataError, Dataset, take
 
 
+def split_labeled(labeled: Dataset, n_labeled: int = 10_000, seed: int = 0, whole_episodes: bool = True) -> Dataset:
+    """L alone: n_labeled transitions of `labeled`, the same rows `split_labeled_unlabeled` gives it
+    (L's draw does not depend on U), for a variant that reads no U. Raises DataError if `labeled` has
+    no rewards or fewer transitions than asked."""
+    if not labeled.has_rewards:
+        raise DataError(f"labeled source {labeled.source!r} has no rewards: it can only be the unlabeled source")
+    _check_size("labeled", labeled, n_labeled)
+    lab = take(labeled, n_labeled, whole_episodes, seed, what=f"labeled source {labeled.source!r}")
+    return replace(lab, role="labeled",
+                   provenance={**lab.provenance, "split": {"role": "labeled", "n": n_labeled, "seed": seed,
+                                                           "whole_episodes": whole_episodes}})
+
+
 def split_labeled_unlabeled(labeled: Dataset, unlabeled: Dataset, n_labeled: int = 10_000,
                             n_unlabeled: int = 1_000_000, seed: int = 0,
                             whole_episodes: bool = True) -> tuple[Dataset, Dataset]:
@@ -24,16 +37,17 @@ def split_labeled_unlabeled(labeled: Dataset, unlabeled: Dataset, n_labeled: int
         raise DataError(f"labeled source {labeled.source!r} has no rewards: it can only be the unlabeled source")
     if labeled.env_id != unlabeled.env_id:
         raise DataError(f"labeled source is for {labeled.env_id}, unlabeled source for {unlabeled.env_id}")
-    for role, ds, n in (("labeled", labeled, n_labeled), ("unlabeled", unlabeled, n_unlabeled)):
-        if isinstance(n, int) and not isinstance(n, bool) and n > len(ds):
-            raise DataError(f"{role} source {ds.source!r} has {len(ds)} transitions, {n} asked")
+    _check_size("labeled", labeled, n_labeled)
+    _check_size("unlabeled", unlabeled, n_unlabeled)
+    lab = split_labeled(labeled, n_labeled, seed, whole_episodes)
     # Distinct seeds per role, so one source in both roles is not drawn in the same order.
-    lab = take(labeled, n_labeled, whole_episodes, seed, what=f"labeled source {labeled.source!r}")
     unl = take(unlabeled, n_unlabeled, whole_episodes, seed + 1, what=f"unlabeled source {unlabeled.source!r}")
-    lab = replace(lab, role="labeled",
-                  provenance={**lab.provenance, "split": {"role": "labeled", "n": n_labeled, "seed": seed,
-                                                          "whole_episodes": whole_episodes}})
     unl = unl.without_rewards()
     unl.provenance = {**unl.provenance, "split": {"role": "unlabeled", "n": n_unlabeled, "seed": seed + 1,
                                                   "whole_episodes": whole_episodes}}
     return lab, unl
+
+
+def _check_size(role: str, ds: Dataset, n) -> None:
+    if isinstance(n, int) and not isinstance(n, bool) and n > len(ds):
+        raise DataError(f"{role} source {ds.source!r} has {len(ds)} transitions, {n} asked")

@@ -7,7 +7,9 @@
     behaviour cloning:                                    split -> train_bc -> evaluate
 
 A run's plan holds only the stages its variant reads: no dynamics model for a variant whose critic
-batch has no model share, no reward model unless rollouts or U's labels need one. `render` (videos of
+batch has no model share, no reward model unless rollouts or U's labels need one. Nor does a stage
+read more data than it uses: one that reads no U (b1's every stage, any R[L], v1's policy) takes a
+split of L alone, so U's source and size are not in its key. `render` (videos of
 the final policy) is planned only with `render.enabled`.
 
 A `StageCall` is one stage with its config and its input calls; its key (the artifact key) hashes the
@@ -119,11 +121,7 @@ def _buffer(ds: Dataset, device: str, rewards: Optional[np.ndarray] = None) -> T
                                         ds.terminals.astype(np.float32), rew, device=device)
 
 
-def _split_data(split: Artifact) -> tuple[Dataset, Dataset]:
-    return read_dataset(split.file("L.h5")), read_dataset(split.file("U.h5"))
-
-
-def _training_arrays(L: Dataset, U: Dataset, sources: list[str], target: str, device: str):
+def _training_arrays(L: Dataset, U: Optional[Dataset], sources: list[str], target: str, device: str):
     """Inputs (s, a), targets (Δs or r) and the labeled-row mask over the chosen sources.
     Reward targets on U are 0 (UDS): R trains on U only in variants that zero U's rewards."""
     parts = [(L, True)] + ([(U, False)] if "U" in sources else [])
@@ -159,10 +157,14 @@ def compute_dataset(call, inputs, out, ctx, scratch) -> dict:
 
 
 def compute_split(call, inputs, out, ctx, scratch) -> dict:
-    from .split import split_labeled_unlabeled
+    from .split import split_labeled, split_labeled_unlabeled
 
     c = call.config
     lab = read_dataset(inputs["labeled"].file(DATA_FILE))
+    if "unlabeled" not in inputs:  # the split of a variant that reads no U (plan_run): L alone
+        L = split_labeled(lab, c["n_labeled"], c["seed"])
+        write_dataset(L, out / "L.h5")
+        return {"split/labeled": len(L), "split/unlabeled": 0, "split/u_shared_with": ""}
     unl = read_dataset(inputs["unlabeled"].file(DATA_FILE))
     L, U = split_labeled_unlabeled(lab, unl, c["n_labeled"], c["n_unlabeled"], c["seed"])
     write_dataset(L, out / "L.h5")
@@ -194,7 +196,9 @@ def _split_with_same_u(store: ArtifactStore, call: StageCall) -> Optional[Artifa
 def _compute_ensemble(target: str, name: str):
     def compute(call, inputs, out, ctx, scratch) -> dict:
         c = call.config
-        L, U = _split_data(inputs["split"])
+        split = inputs["split"]
+        L = read_dataset(split.file("L.h5"))
+        U = read_dataset(split.file("U.h5")) if "U" in c["sources"] else None
         x, y, src = _training_arrays(L, U, c["sources"], target, ctx.device)
         torch.manual_seed(c["seed"])  # the initial weights are part of the experiment, not of process history
         model = ProbabilisticEnsemble(x.shape[1], y.shape[1], EnsembleConfig.from_dict(c["model"])).to(ctx.device)
@@ -214,7 +218,7 @@ def _compute_ensemble(target: str, name: str):
 
 def compute_label(call, inputs, out, ctx, scratch) -> dict:
     c = call.config
-    _, U = _split_data(inputs["split"])
+    U = read_dataset(inputs["split"].file("U.h5"))
     rm = ProbabilisticEnsemble.load(inputs["reward"].file("reward.pt"), ctx.device)
     obs = torch.as_tensor(U.observations, device=ctx.device)
     act = torch.as_tensor(U.actions, device=ctx.device)
@@ -233,7 +237,7 @@ def compute_combo(call, inputs, out, ctx, scratch) -> dict:
     split = inputs["split"]
     L = read_dataset(split.file("L.h5"))
     u_buf = None
-    if variant.u_rewards != "none" or "U" in variant.rollout_starts:
+    if variant.policy_reads_unlabeled:
         U = read_dataset(split.file("U.h5"))
         rew = np.load(inputs["labels"].file("rewards.npy"), allow_pickle=False) if "labels" in inputs else None
         u_buf = _buffer(U, ctx.device, rew if rew is not None else np.zeros(len(U), np.float32))
@@ -473,20 +477,33 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
     d = cfg.data
     label = f"{name}/{variant.name}/s{seed}"
     lab = dataset_call(d.labeled_source, env_id, d.n_labeled, d.seed, store, "labeled")
-    unl = dataset_call(d.unlabeled_source, env_id, d.n_unlabeled, d.seed, store, "unlabeled")
-    split = StageCall("split", {"n_labeled": d.n_labeled, "n_unlabeled": d.n_unlabeled, "seed": d.seed},
-                      (("labeled", lab), ("unlabeled", unl)), label=f"{name}")
+    # Each stage reads the split of the data it uses: L alone unless it reads U. So U's source and
+    # size are in no key of a stage that never sees U: b1, cql and bc train once per seed in a sweep
+    # over U (and a grid of them makes no U), and R[L] is one model per seed for every variant.
+    split_l = StageCall("split", {"n_labeled": d.n_labeled, "seed": d.seed}, (("labeled", lab),),
+                        label=f"{name} (L only)")
+    split = split_l  # the run's split: L and U where any of its stages reads U
+    if variant.uses_unlabeled:
+        unl = dataset_call(d.unlabeled_source, env_id, d.n_unlabeled, d.seed, store, "unlabeled")
+        split = StageCall("split", {"n_labeled": d.n_labeled, "n_unlabeled": d.n_unlabeled, "seed": d.seed},
+                          (("labeled", lab), ("unlabeled", unl)), label=f"{name}")
+
+    def split_for(sources) -> StageCall:
+        return split if "U" in sources else split_l
+
     calls: dict[str, StageCall] = {"dataset": lab, "split": split}
-    policy_inputs: list[tuple[str, StageCall]] = [("split", split)]
+    policy_inputs: list[tuple[str, StageCall]] = [("split", split if variant.policy_reads_unlabeled else split_l)]
     if variant.dynamics_data:  # empty for a variant with no model share (CQL, BC)
         calls["train_dynamics"] = dyn = StageCall(
             "train_dynamics", {"model": cfg.dynamics.to_dict(), "sources": sorted(variant.dynamics_data), "seed": seed,
-             **prec["train_dynamics"]}, (("split", split),), label=f"{name}/s{seed}/P[{'+'.join(sorted(variant.dynamics_data))}]")
+             **prec["train_dynamics"]}, (("split", split_for(variant.dynamics_data)),),
+            label=f"{name}/s{seed}/P[{'+'.join(sorted(variant.dynamics_data))}]")
         policy_inputs.append(("dynamics", dyn))
     if variant.reward_data:
         calls["train_reward"] = rew = StageCall(
             "train_reward", {"model": cfg.reward.to_dict(), "sources": sorted(variant.reward_data), "seed": seed,
-             **prec["train_reward"]}, (("split", split),), label=f"{name}/s{seed}/R[{'+'.join(sorted(variant.reward_data))}]")
+             **prec["train_reward"]}, (("split", split_for(variant.reward_data)),),
+            label=f"{name}/s{seed}/R[{'+'.join(sorted(variant.reward_data))}]")
         policy_inputs.append(("reward", rew))
         if variant.u_rewards == "predicted":
             labels = StageCall("label_unlabeled", {"u_rewards": "predicted"}, (("split", split), ("reward", rew)),
@@ -511,6 +528,11 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
         calls["render"] = StageCall("render", {"env": env_id, "episodes": cfg.render.episodes,
                                                "seed": final_eval_seed(seed)}, (ev_input,), label=label)
     return calls
+
+
+def calls_of(calls: dict[str, StageCall], stage: str) -> dict[str, StageCall]:
+    """Every call of `stage` in one run's plan, by key: a run may read two splits (L alone, L∪U)."""
+    return {c.key: c for c in plan_calls(calls) if c.stage == stage}
 
 
 def plan_calls(calls: dict[str, StageCall]) -> Iterator[StageCall]:

@@ -78,6 +78,10 @@ def test_rerun_computes_nothing_and_shares_the_dynamics_model(first_grid, smoke_
     dyn = [s for s in computed if s["stage"] == "train_dynamics"]
     assert len(dyn) == 2  # one on L (b1), one on L∪U shared by b2, v1, v2 and v3
     assert sum("P[L+U]" in s["label"] for s in dyn) == 1
+    # R[L] reads L alone: one model for b1, b2, v1 and v3 (v2's R is on L∪U); one split of L alone
+    # (b1's, and R[L]'s), one of L∪U
+    assert sorted(s["label"] for s in computed if s["stage"] == "train_reward") == ["hopper/s0/R[L+U]", "hopper/s0/R[L]"]
+    assert sorted(s["label"] for s in out.stages if s["stage"] == "split") == ["hopper", "hopper (L only)"]
     caplog.set_level(logging.INFO, logger="combou")
     t0 = time.time()
     again = grid(smoke_cfg, ["Hopper-v5"], VARIANTS, [0], name="t-grid", progress=False)
@@ -114,6 +118,11 @@ def test_stage_force_reruns_only_that_stage_then_downstream(first_grid, home, ca
     dyn_after = _created(home, "train_dynamics")
     assert dyn_after.keys() == dyn_before.keys()
     assert sum(dyn_after[k] != dyn_before[k] for k in dyn_before) == 1  # only P[L+U]; b1's P[L] untouched
+    # v1 reads two splits, L alone (its R[L] and its policy) and L∪U (its P[L+U]): both are its splits
+    assert main(["stage", "split", "--env", "hopper", "--variant", "v1", "--seed", "0", "--force", "--quiet"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("split")]
+    assert sorted(ln.split(":")[0] for ln in lines) == ["split hopper", "split hopper (L only)"]
+    assert all("computed" in ln for ln in lines)
 
 
 def test_report_writes_table_runs_csv_and_pngs(first_grid, home, tmp_path):
@@ -144,14 +153,22 @@ def test_report_writes_table_runs_csv_and_pngs(first_grid, home, tmp_path):
         assert row["artifact_train_combo"] and float(row["combo_seconds"]) > 0
         assert float(row["ref_data_return"]) > 0  # L is expert data: its discounted return is positive
         # the content hashes are the files' own: the policy's, and L's and U's of the split it came from
-        policy = ArtifactStore().get("train_combo", row["artifact_train_combo"])
-        split = ArtifactStore().get("split", policy.manifest["inputs"]["split"])
+        # (b1 reads no U: blank; v1's policy reads L alone, its U comes through the dynamics model's split)
+        store = ArtifactStore()
+        policy = store.get("train_combo", row["artifact_train_combo"])
+        split = store.get("split", policy.manifest["inputs"]["split"])
         assert row["sha256_policy"] == file_digest(policy.file("policy.pt"))[:16]
-        assert (row["sha256_L"], row["sha256_U"]) == (file_digest(split.file("L.h5"))[:16],
-                                                      file_digest(split.file("U.h5"))[:16])
+        assert row["sha256_L"] == file_digest(split.file("L.h5"))[:16]
+        if row["variant"] == "b1":
+            assert row["sha256_U"] == "" and not split.file("U.h5").exists()
+        else:
+            dyn = store.get("train_dynamics", policy.manifest["inputs"]["dynamics"])
+            full = store.get("split", dyn.manifest["inputs"]["split"])
+            assert row["sha256_U"] == file_digest(full.file("U.h5"))[:16]
         # the machine that trained it, from the policy's manifest to the run's tag and the report's column
         assert row["cpu"] == policy.manifest["versions"]["cpu"] == precision.cpu_model() != ""
-    assert len({r["sha256_policy"] for r in rows}) == len(rows) and len({r["sha256_U"] for r in rows}) == 1
+    assert len({r["sha256_policy"] for r in rows}) == len(rows) and len({r["sha256_L"] for r in rows}) == 1
+    assert len({r["sha256_U"] for r in rows if r["variant"] != "b1"}) == 1
     parent = max((r for r in runs if r.data.tags.get("combou.role") == "grid"), key=lambda r: r.info.start_time)
     assert {a.path for a in tr.client.list_artifacts(parent.info.run_id, "report")} >= {"report/table1.md",
                                                                                        "report/runs.csv"}

@@ -11,6 +11,7 @@ from flows.flows import grid
 from flows.report import collect, records, write_report
 from flows.sweep_report import axes_of, sweep_figure
 from flows.tracking import Tracker
+from pipeline.store import file_digest
 from pipeline.sweep import load_sweep
 
 
@@ -31,13 +32,47 @@ def n_grid(smoke_cfg):
     return grid(smoke_cfg, ["hopper"], ["b1", "v3"], [8], name="t-sweep-n", progress=False, sweep=sweep)
 
 
+@pytest.fixture(scope="module")
+def u_grid(smoke_cfg):
+    sweep = load_sweep(sweeps=("data.n_unlabeled=5000,20000",))
+    return grid(smoke_cfg, ["hopper"], ["b1", "v3"], [9], name="t-sweep-u", progress=False, sweep=sweep)
+
+
+def test_a_sweep_over_u_trains_a_variant_that_reads_no_u_once(u_grid):
+    out = u_grid
+    assert not out.failed, [r.error for r in out.failed]
+    assert len(out.runs) == 4
+    computed = [s for s in out.stages if s["how"] == "computed"]
+    policies = sorted(s["label"] for s in computed if s["stage"] == "train_combo")
+    # b1's policy serves both points (no point in its label); v3's, one each
+    assert policies == ["hopper/b1/s9", "hopper/v3/s9 [n_unlabeled=20000]", "hopper/v3/s9 [n_unlabeled=5000]"]
+    assert _stage_counts(out, "computed")["evaluate"] == 3
+    # R[L] reads no U either: one model for b1 and both of v3's points; P[L+U] and the labels, one per point
+    assert sorted(s["label"] for s in computed if s["stage"] == "train_reward") == ["hopper/s9/R[L]"]
+    assert _stage_counts(out, "computed")["label_unlabeled"] == 2
+    splits = {s["label"].split(" [")[0]: s for s in out.stages if s["stage"] == "split"}
+    alone = splits.pop("hopper (L only)")
+    assert not os.path.exists(os.path.join(alone["path"], "U.h5")) and int(alone["metrics"]["split/unlabeled"]) == 0
+    (with_u,) = splits.values()  # v3's two splits share one label, with their points
+    assert file_digest(os.path.join(alone["path"], "L.h5")) == file_digest(os.path.join(with_u["path"], "L.h5"))
+    # MLflow: one run per point for b1 too, the same numbers, told apart by the point
+    tr = Tracker("t-sweep-u")
+    b1 = tr.client.search_runs([tr.experiment_id], "tags.variant = 'b1' and tags.`combou.role` = 'run'")
+    assert sorted(r.info.run_name for r in b1) == ["hopper-b1-s9-n_unlabeled=20000", "hopper-b1-s9-n_unlabeled=5000"]
+    assert len({r.data.tags["artifact.train_combo"] for r in b1}) == 1
+    assert len({r.data.tags["combou.identity"] for r in b1}) == 2
+    assert b1[0].data.metrics["final/normalized_score"] == b1[1].data.metrics["final/normalized_score"]
+    assert {r.info.status for r in b1} == {"FINISHED"}
+
+
 def test_a_cql_weight_sweep_computes_data_and_models_once(cql_grid):
     out = cql_grid
     assert not out.failed, [r.error for r in out.failed]
     assert len(out.runs) == 4  # 2 variants x 2 points
     keys = [s["key"] for s in out.stages]
     assert len(keys) == len(set(keys))  # each stage call submitted once, however many runs need it
-    assert _stage_counts(out) == {"dataset": 2, "split": 1, "train_dynamics": 2, "train_reward": 1,
+    # two splits: L alone (b1's, and R[L]'s) and L∪U (v3's), both shared by the points
+    assert _stage_counts(out) == {"dataset": 2, "split": 2, "train_dynamics": 2, "train_reward": 1,
                                   "label_unlabeled": 1, "train_combo": 4, "evaluate": 4}
     computed = _stage_counts(out, "computed")
     for stage, n in {"train_dynamics": 2, "train_reward": 1, "label_unlabeled": 1, "train_combo": 4, "evaluate": 4}.items():
@@ -50,11 +85,11 @@ def test_an_n_labeled_sweep_shares_the_random_data_and_u(n_grid, home):
     datasets = [s for s in out.stages if s["stage"] == "dataset"]
     assert sorted(s["label"].split(" [")[0] for s in datasets) == [
         "hopper-expert-500-s0", "hopper-expert-5000-s0", "hopper-random-20000-s0"]
-    # per point: one split, dynamics on L and on L∪U, one reward model, one labelling
-    assert _stage_counts(out) == {"dataset": 3, "split": 2, "train_dynamics": 4, "train_reward": 2,
+    # per point: splits of L alone and of L∪U, dynamics on L and on L∪U, one reward model, one labelling
+    assert _stage_counts(out) == {"dataset": 3, "split": 4, "train_dynamics": 4, "train_reward": 2,
                                   "label_unlabeled": 2, "train_combo": 4, "evaluate": 4}
     assert _stage_counts(out, "computed")["train_dynamics"] == 4
-    splits = [s for s in out.stages if s["stage"] == "split"]
+    splits = [s for s in out.stages if s["stage"] == "split" and "(L only)" not in s["label"]]
     sizes = sorted(int(s["metrics"]["split/labeled"]) for s in splits)
     assert sizes == [500, 5000]
     # U depends on neither n_labeled nor L: both splits hold one file (a hard link), not two copies

@@ -15,14 +15,19 @@ MODEL_STAGES = {"train_dynamics", "train_reward", "label_unlabeled"}
 # evaluate's key hashes its config and its inputs' keys, recursively: pinning it pins every stage of
 # the run (dataset, split, dynamics, reward, labels, train_combo). These are the keys of the running
 # study's cached artifacts (study profile) and of the smoke grid, computed before the baselines' rows
-# and columns were added to the variant table: a change here invalidates every cached run.
+# and columns were added to the variant table: a change here invalidates every cached run. They
+# changed once on purpose (session 17): a stage that reads no U takes a split of L alone, so b1's
+# keys and the R[L] of b2, v1 and v3 lost U's source and size (v2's, all on L∪U, are as they were).
+# Before it: study b1 b6c1fbbcfad5ab518696, b2 1c2db233d212f7f945ad, v1 aab715f50266a2fe6fa8,
+# v3 acf93b2564bad68f834d; smoke b1 8145b21237043548fd37, b2 3f0319f2551178531bf3,
+# v1 08cce986527f4fb6e829, v3 3483917730ea0054db45.
 PINNED_EVALUATE_KEYS = {
-    ("study", "b1"): "b6c1fbbcfad5ab518696", ("study", "b2"): "1c2db233d212f7f945ad",
-    ("study", "v1"): "aab715f50266a2fe6fa8", ("study", "v2"): "4d06992de098e38d0751",
-    ("study", "v3"): "acf93b2564bad68f834d",
-    ("smoke", "b1"): "8145b21237043548fd37", ("smoke", "b2"): "3f0319f2551178531bf3",
-    ("smoke", "v1"): "08cce986527f4fb6e829", ("smoke", "v2"): "14152e36f7d0b9218bd4",
-    ("smoke", "v3"): "3483917730ea0054db45",
+    ("study", "b1"): "5301a5a20dff4bd294f7", ("study", "b2"): "7a5f6d520a93d7f7e593",
+    ("study", "v1"): "2be0bfc778f1629f0e4f", ("study", "v2"): "4d06992de098e38d0751",
+    ("study", "v3"): "f1e5d5cefa7893be8c48",
+    ("smoke", "b1"): "9756e5abc5cc472d0a96", ("smoke", "b2"): "d61e9436812de1553b6d",
+    ("smoke", "v1"): "7904a6c798e7237c4efc", ("smoke", "v2"): "14152e36f7d0b9218bd4",
+    ("smoke", "v3"): "4b19e978d7c29d8e8683",
 }
 
 
@@ -80,8 +85,8 @@ def test_bc_takes_its_loss_from_bc_and_its_budget_from_combo(store):
     assert tuple(cfg["actor_hidden"]) == smoke.combo.sac.actor_hidden and cfg["loss"] == "nll"
     assert plan(store, "bc", overrides=("bc.loss=mse",))["train_bc"].key != calls["train_bc"].key
     assert plan(store, "bc", overrides=("combo.epochs=7",))["train_bc"].config["bc"]["epochs"] == 7
-    # BC reads the split only: the same split as every other variant of the env.
-    assert calls["split"].key == plan(store, "b1")["split"].key
+    # BC reads the split only, L's part: the split of every variant that reads no U.
+    assert calls["split"].key == plan(store, "b1")["split"].key == plan(store, "cql")["split"].key
 
 
 def test_every_variant_has_one_policy_stage_and_an_evaluation(store):
@@ -89,3 +94,27 @@ def test_every_variant_has_one_policy_stage_and_an_evaluation(store):
         calls = plan(store, v)
         assert sum(s in calls for s in ("train_combo", "train_bc")) == 1
         assert calls["evaluate"].inputs[0][1] is policy_call(calls)
+
+
+U_SETTINGS = [("data.unlabeled_source=expert",), ("data.n_unlabeled=7000",)]
+
+
+@pytest.mark.parametrize("changed", U_SETTINGS)
+def test_a_variant_that_reads_no_u_has_the_same_keys_whatever_u_is(store, changed):
+    """b1, cql and bc read L alone: their split has no U input, so a sweep over U's source or size
+    trains them once per seed; every variant that reads U gets new keys from the split on."""
+    for v in (*PAPER_VARIANTS, *BASELINES, *ABLATIONS):
+        base, other = plan(store, v), plan(store, v, overrides=changed)
+        if VARIANTS[v].uses_unlabeled:
+            assert dict(base["split"].inputs).keys() == {"labeled", "unlabeled"}
+            assert base["split"].key != other["split"].key and base["evaluate"].key != other["evaluate"].key, v
+        else:
+            assert [n for n, _ in base["split"].inputs] == ["labeled"] and "n_unlabeled" not in base["split"].config
+            assert {k: c.key for k, c in base.items()} == {k: c.key for k, c in other.items()}, v
+    # R[L] reads no U: one model whatever U is, shared by every variant that trains it
+    r_l = {plan(store, v, overrides=o)["train_reward"].key for v in ("b1", "b2", "v1", "v3") for o in [(), *U_SETTINGS]}
+    assert len(r_l) == 1
+    assert plan(store, "v2")["train_reward"].key != plan(store, "v2", overrides=U_SETTINGS[0])["train_reward"].key
+    # L's size is still in every key
+    for v in ("b1", "bc", "v3"):
+        assert plan(store, v, overrides=("data.n_labeled=700",))["split"].key != plan(store, v)["split"].key

@@ -14,13 +14,14 @@ from pipeline.store import ArtifactStore
 # Keys of artifacts a store made before the setting existed holds (the study profile's, computed with
 # the code of commit 26c3d56): a change that moved them would recompute a whole study. The profile
 # then rolled out 1 step on Walker2d (5 since session 8: other walker2d COMBO keys, on purpose), so
-# the walker2d key is checked with that setting given explicitly.
+# the walker2d key is checked with that setting given explicitly. Session 17 moved these on purpose:
+# b1's stages and every R[L] read a split of L alone (tests/pipeline/test_plan.py has the old keys).
 STUDY_THEN = ('env_overrides={"walker2d": {"combo.rollout.horizon": 1}}',)
-STUDY_KEYS = {("hopper", "b1", 0, "train_dynamics"): "cc2e21582abfa2576b3d",
-              ("hopper", "b1", 0, "train_reward"): "16031ae6c781f0873faf",
-              ("hopper", "b1", 0, "train_combo"): "14db9ce6e9f29e085c9c",
-              ("hopper", "v3", 0, "label_unlabeled"): "28caa0c3b1b9939a1b7c",
-              ("walker2d", "v3", 1, "train_combo"): "ecba809d95f4e172e4af"}
+STUDY_KEYS = {("hopper", "b1", 0, "train_dynamics"): "4bf99a87fe11b4848414",
+              ("hopper", "b1", 0, "train_reward"): "b6bc4802ff8d6be8cf4b",
+              ("hopper", "b1", 0, "train_combo"): "35ff78f8b9754349fe8a",
+              ("hopper", "v3", 0, "label_unlabeled"): "e27086bbd2f78b2052b8",
+              ("walker2d", "v3", 1, "train_combo"): "53383ca0938c383fd253"}
 
 
 def _keys(tmp_path, setting: str, profile: str = "study", overrides: tuple[str, ...] = ()) -> dict:

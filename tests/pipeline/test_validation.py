@@ -10,7 +10,7 @@ import pytest
 import pipeline.dataset as dataset_mod
 from pipeline.dataset import DataError, Dataset, read_dataset, write_dataset
 from pipeline.importers import import_d4rl
-from pipeline.split import split_labeled_unlabeled
+from pipeline.split import split_labeled, split_labeled_unlabeled
 
 N = 50
 
@@ -174,6 +174,20 @@ def test_split_roles(dirs):
     # A source without rewards can still be the unlabeled one.
     _, unl2 = split_labeled_unlabeled(valid(), valid().without_rewards(), n_labeled=20, n_unlabeled=30)
     assert unl2.rewards is None
+
+
+def test_l_alone_is_the_l_of_a_split_with_u():
+    """A variant that reads no U is planned on `split_labeled`: the same rows, whatever U would be."""
+    alone = split_labeled(valid(), n_labeled=20, seed=3)
+    for n_u in (5, 30):
+        with_u, _ = split_labeled_unlabeled(valid(), valid(), n_labeled=20, n_unlabeled=n_u, seed=3)
+        np.testing.assert_array_equal(alone.observations, with_u.observations)
+        np.testing.assert_array_equal(alone.rewards, with_u.rewards)
+        assert alone.provenance == with_u.provenance and alone.role == "labeled"
+    with pytest.raises(DataError, match=r"^labeled source 'test' has 50 transitions, 51 asked$"):
+        split_labeled(valid(), n_labeled=51)
+    with pytest.raises(DataError, match=r"^labeled source 'test' has no rewards"):
+        split_labeled(valid().without_rewards(), n_labeled=10)
 
 
 def test_failed_write_leaves_no_temp_file(dirs, monkeypatch):
