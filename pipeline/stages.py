@@ -481,7 +481,7 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
     # size are in no key of a stage that never sees U: b1, cql and bc train once per seed in a sweep
     # over U (and a grid of them makes no U), and R[L] is one model per seed for every variant.
     split_l = StageCall("split", {"n_labeled": d.n_labeled, "seed": d.seed}, (("labeled", lab),),
-                        label=f"{name} (L only)")
+                        label=f"{name}/L")
     split = split_l  # the run's split: L and U where any of its stages reads U
     if variant.uses_unlabeled:
         unl = dataset_call(d.unlabeled_source, env_id, d.n_unlabeled, d.seed, store, "unlabeled")

@@ -18,7 +18,8 @@ def test_two_concurrent_grids_compute_each_artifact_once(tmp_path, launch_env):
     assert [p.returncode for p in procs] == [0, 0], outs
     computed = [m for out in outs for m in re.findall(r"^(\S+ \S+): computed", out, re.M)]
     cached = [m for out in outs for m in re.findall(r"^(\S+ \S+): cached", out, re.M)]
-    assert len(computed) == len(set(computed)) == 10  # 2 datasets, split, 2 dynamics, reward, 2 combo, 2 eval
+    # 2 datasets, 2 splits (L alone: b1's and R[L]'s; L∪U: v1's P[L+U]), 2 dynamics, reward, 2 combo, 2 eval
+    assert len(computed) == len(set(computed)) == 11
     assert sorted(cached) == sorted(computed)
     manifests = list((tmp_path / "home" / "artifacts").glob("*/*/manifest.json"))
-    assert len(manifests) == 10
+    assert len(manifests) == 11

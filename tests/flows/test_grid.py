@@ -81,7 +81,7 @@ def test_rerun_computes_nothing_and_shares_the_dynamics_model(first_grid, smoke_
     # R[L] reads L alone: one model for b1, b2, v1 and v3 (v2's R is on L∪U); one split of L alone
     # (b1's, and R[L]'s), one of L∪U
     assert sorted(s["label"] for s in computed if s["stage"] == "train_reward") == ["hopper/s0/R[L+U]", "hopper/s0/R[L]"]
-    assert sorted(s["label"] for s in out.stages if s["stage"] == "split") == ["hopper", "hopper (L only)"]
+    assert sorted(s["label"] for s in out.stages if s["stage"] == "split") == ["hopper", "hopper/L"]
     caplog.set_level(logging.INFO, logger="combou")
     t0 = time.time()
     again = grid(smoke_cfg, ["Hopper-v5"], VARIANTS, [0], name="t-grid", progress=False)
@@ -121,7 +121,7 @@ def test_stage_force_reruns_only_that_stage_then_downstream(first_grid, home, ca
     # v1 reads two splits, L alone (its R[L] and its policy) and L∪U (its P[L+U]): both are its splits
     assert main(["stage", "split", "--env", "hopper", "--variant", "v1", "--seed", "0", "--force", "--quiet"]) == 0
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("split")]
-    assert sorted(ln.split(":")[0] for ln in lines) == ["split hopper", "split hopper (L only)"]
+    assert sorted(ln.split(":")[0] for ln in lines) == ["split hopper", "split hopper/L"]
     assert all("computed" in ln for ln in lines)
 
 

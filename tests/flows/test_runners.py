@@ -83,7 +83,7 @@ def grids(tmp_path_factory) -> dict[str, dict]:
 def test_each_runner_finishes_and_leaves_no_process(grids):
     for kind, g in grids.items():
         assert g["rc"] == 0, f"{kind} grid failed:\n{g['log']}"
-        assert "2 run(s)" in g["log"] and "stages: 10 computed" in g["log"], g["log"]
+        assert "2 run(s)" in g["log"] and "stages: 11 computed" in g["log"], g["log"]
         p: ManagedProcess = g["proc"]
         assert len(p.descendants()) > 1, f"{kind}: no child process was seen (ephemeral server, workers)"
         assert not p.living(), f"{kind}: processes left running: {p.living()}"
@@ -93,7 +93,7 @@ def test_same_artifacts_on_every_runner(grids):
     homes = {k: g["home"] for k, g in grids.items()}
     keys = {k: artifact_keys(h) for k, h in homes.items()}
     ref = keys["local"]
-    assert len(ref) == 10 and {s for s, _ in ref} >= {"dataset", "split", "train_dynamics", "train_reward",
+    assert len(ref) == 11 and {s for s, _ in ref} >= {"dataset", "split", "train_dynamics", "train_reward",
                                                        "train_combo", "evaluate"}
     for kind, ks in keys.items():
         assert ks == ref, f"{kind} computed other artifacts than local: {ks ^ ref}"

@@ -265,7 +265,7 @@ def test_last_relaunch_ends_with_the_metrics_of_an_uninterrupted_run(chain, refe
     final = chain["final"]
     assert final is not None, f"an earlier launch of the chain failed: {chain['phases']}"
     assert final.returncode == 0, final.stdout[-3000:] + final.stderr[-3000:]
-    assert "stages: 2 computed, 5 cached" in final.stdout, final.stdout
+    assert "stages: 2 computed, 4 cached" in final.stdout, final.stdout  # b1 reads no U: no U dataset
     home = chain["home"]
     assert stage_results(home) == reference["results"]
     assert entries(home, "train_combo", hidden=True) == []  # the stopped writers' temporary directories

@@ -51,7 +51,7 @@ def test_a_sweep_over_u_trains_a_variant_that_reads_no_u_once(u_grid):
     assert sorted(s["label"] for s in computed if s["stage"] == "train_reward") == ["hopper/s9/R[L]"]
     assert _stage_counts(out, "computed")["label_unlabeled"] == 2
     splits = {s["label"].split(" [")[0]: s for s in out.stages if s["stage"] == "split"}
-    alone = splits.pop("hopper (L only)")
+    alone = splits.pop("hopper/L")
     assert not os.path.exists(os.path.join(alone["path"], "U.h5")) and int(alone["metrics"]["split/unlabeled"]) == 0
     (with_u,) = splits.values()  # v3's two splits share one label, with their points
     assert file_digest(os.path.join(alone["path"], "L.h5")) == file_digest(os.path.join(with_u["path"], "L.h5"))
@@ -89,7 +89,7 @@ def test_an_n_labeled_sweep_shares_the_random_data_and_u(n_grid, home):
     assert _stage_counts(out) == {"dataset": 3, "split": 4, "train_dynamics": 4, "train_reward": 2,
                                   "label_unlabeled": 2, "train_combo": 4, "evaluate": 4}
     assert _stage_counts(out, "computed")["train_dynamics"] == 4
-    splits = [s for s in out.stages if s["stage"] == "split" and "(L only)" not in s["label"]]
+    splits = [s for s in out.stages if s["stage"] == "split" and "/L" not in s["label"]]
     sizes = sorted(int(s["metrics"]["split/labeled"]) for s in splits)
     assert sizes == [500, 5000]
     # U depends on neither n_labeled nor L: both splits hold one file (a hard link), not two copies

@@ -103,21 +103,21 @@ def test_grid_through_mlflow_prefect_and_dask_servers_on_loopback(tmp_path):
         combos = sorted((home / "artifacts" / "train_combo").glob("*/manifest.json"))
         assert len(combos) == 2
         manifests = [json.loads(m.read_text()) for m in (home / "artifacts").glob("*/*/manifest.json")]
-        assert len(manifests) == 10
+        assert len(manifests) == 11
         assert {m["versions"]["pid"] for m in manifests} <= worker_pids
         assert all((home / "artifacts" / "train_combo" / m.parent.name / "policy.pt").exists() for m in combos)
 
-        # Prefect, through its API: the flow run and its ten stage task runs, all completed.
+        # Prefect, through its API: the flow run and its eleven stage task runs, all completed.
         flows = _post(f"{pf.url}/flow_runs/filter", {"flow_runs": {"name": {"any_": ["topo"]}}})
         assert len(flows) == 1 and flows[0]["state_type"] == "COMPLETED", flows
         deadline = time.monotonic() + 60  # task-run states reach the API as events: allow them a moment
         tasks: list = []
         while time.monotonic() < deadline:
             tasks = _post(f"{pf.url}/task_runs/filter", {"flow_runs": {"id": {"any_": [flows[0]["id"]]}}})
-            if len(tasks) == 10 and all(t["state_type"] == "COMPLETED" for t in tasks):
+            if len(tasks) == 11 and all(t["state_type"] == "COMPLETED" for t in tasks):
                 break
             time.sleep(1)
-        assert sorted(t["state_type"] for t in tasks) == ["COMPLETED"] * 10, [(t["name"], t["state_type"]) for t in tasks]
+        assert sorted(t["state_type"] for t in tasks) == ["COMPLETED"] * 11, [(t["name"], t["state_type"]) for t in tasks]
     finally:
         if cluster is not None:
             cluster.close(timeout=60)
