@@ -9,16 +9,18 @@
 cd "$(dirname "$0")/.."
 export STUDY="${STUDY:-$HOME/combou-study}" WORKERS=1
 run() { bash results/run_study.sh "$@"; }
-# Lane 1 (~8 h): the last cross-check of hopper, the CDS rule comparison, then the U-quality sweep.
-# A d3rlpy run (~1 h) does not resume: it starts early in a session.
-( CROSS_ENVS=hopper CROSS_VARIANTS=uds run crosscheck  # d3rlpy's hopper UDS seed 1; the rest is in
-  run cdstop  # CDS+UDS with the UTDS code's top-fraction rule, seed 0 on both envs
-  SWEEPS=u-quality run sweeps  # issue 17: 12 runs, with their data and models
+bash bench/setup_d3rlpy.sh  # once, before the two lanes (both would build it)
+# Lane 1 (~4 h): d3rlpy's walker2d seed 1, b1 and UDS (~1.2 h each, not resumable: start them early
+# in a session; seed 0's are in), then CDS+UDS with the UTDS code's rule on walker2d seed 0.
+( CROSS_ENVS=walker2d CROSS_SEEDS=1 run crosscheck
+  CDS_ENVS=walker2d run cdstop
 ) &
-# Lane 2 (~10 h): the label-budget sweep (8 runs; its 10k point is the main grid's), hopper seed 0's
-# b2-v3 again for the curves `earlier/` lacks (4), then d3rlpy's walker2d b1 and UDS, seeds 0-1.
-SWEEPS=label-budget run sweeps
+# Lane 2 (~7 h): the label-budget runs results/ lacks (b1 seed 1 and v3 seeds 0-1 at 100k), then the
+# U-quality sweep: b1 reads no U, so its two runs serve all three points; v3, six runs.
+SWEEPS=label-budget SWEEP_VARIANTS=b1 SWEEP_SEEDS=1 LB_POINTS=100000 run sweeps
+SWEEPS=label-budget SWEEP_VARIANTS=v3 LB_POINTS=100000 run sweeps
+SWEEPS=u-quality run sweeps
+# hopper seed 0's b2-v3 again, for the curves `earlier/` lacks (4)
 GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="b2 v1 v2 v3" run grid
-CROSS_ENVS=walker2d run crosscheck  # BC's rows are in
 wait
 run report
