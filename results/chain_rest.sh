@@ -10,17 +10,19 @@ cd "$(dirname "$0")/.."
 export STUDY="${STUDY:-$HOME/combou-study}" WORKERS=1
 run() { bash results/run_study.sh "$@"; }
 bash bench/setup_d3rlpy.sh  # once, before the two lanes (both would build it)
-# Lane 1 (~4 h): d3rlpy's walker2d seed 1, b1 and UDS (~1.2 h each, not resumable: start them early
-# in a session; seed 0's are in), then CDS+UDS with the UTDS code's rule on walker2d seed 0.
-( CROSS_ENVS=walker2d CROSS_SEEDS=1 run crosscheck
+# d3rlpy's walker2d seed 1 first, b1 in lane 1 and UDS in lane 2 (~1.2 h each, not resumable, so
+# they start the session; seed 0's are in).
+# Lane 1 (~8 h): then CDS+UDS with the UTDS code's rule on walker2d seed 0, and the U-quality sweep:
+# b1 reads no U, so its two runs (one per seed) serve all three points; v3, six runs.
+( CROSS_ENVS=walker2d CROSS_SEEDS=1 CROSS_VARIANTS=b1 run crosscheck
   CDS_ENVS=walker2d run cdstop
+  SWEEPS=u-quality run sweeps
 ) &
-# Lane 2 (~7 h): the label-budget runs results/ lacks (b1 seed 1 and v3 seeds 0-1 at 100k), then the
-# U-quality sweep: b1 reads no U, so its two runs serve all three points; v3, six runs.
-SWEEPS=label-budget SWEEP_VARIANTS=b1 SWEEP_SEEDS=1 LB_POINTS=100000 run sweeps
-SWEEPS=label-budget SWEEP_VARIANTS=v3 LB_POINTS=100000 run sweeps
-SWEEPS=u-quality run sweeps
-# hopper seed 0's b2-v3 again, for the curves `earlier/` lacks (4)
+# Lane 2 (~8 h): then the label-budget runs results/ lacks (v3 seed 1 at 1k; b1 and v3, seeds 0-1, at
+# 100k), and hopper seed 0's b2-v3 again, for the curves `earlier/` lacks (4).
+CROSS_ENVS=walker2d CROSS_SEEDS=1 CROSS_VARIANTS=uds run crosscheck
+SWEEPS=label-budget SWEEP_VARIANTS=v3 SWEEP_SEEDS=1 LB_POINTS=1000 run sweeps
+SWEEPS=label-budget LB_POINTS=100000 run sweeps
 GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="b2 v1 v2 v3" run grid
 wait
 run report
