@@ -9,18 +9,14 @@
 cd "$(dirname "$0")/.."
 export STUDY="${STUDY:-$HOME/combou-study}" WORKERS=1
 run() { bash results/run_study.sh "$@"; }
-bash bench/setup_d3rlpy.sh  # once, before the two lanes (both would build it)
-# d3rlpy's walker2d seed 1 first, b1 in lane 1 and UDS in lane 2 (~1.2 h each, not resumable, so
-# they start the session; seed 0's are in).
-# Lane 1 (~8 h): then CDS+UDS with the UTDS code's rule on walker2d seed 0, and the U-quality sweep:
-# b1 reads no U, so its two runs (one per seed) serve all three points; v3, six runs.
-( CROSS_ENVS=walker2d CROSS_SEEDS=1 CROSS_VARIANTS=b1 run crosscheck
+# (The d3rlpy cross-check is complete: every row is in results/crosscheck.csv.)
+# Lane 1 (~4 h): the U-quality sweep (b1 reads no U, so its two runs, one per seed, serve all three
+# points; v3, six runs), then CDS+UDS with the UTDS code's rule on walker2d seed 0.
+( SWEEPS=u-quality run sweeps
   CDS_ENVS=walker2d run cdstop
-  SWEEPS=u-quality run sweeps
 ) &
-# Lane 2 (~8 h): then the label-budget runs results/ lacks (v3 seed 1 at 1k; b1 and v3, seeds 0-1, at
-# 100k), and hopper seed 0's b2-v3 again, for the curves `earlier/` lacks (4).
-CROSS_ENVS=walker2d CROSS_SEEDS=1 CROSS_VARIANTS=uds run crosscheck
+# Lane 2 (~4 h): the label-budget runs results/ lacks (v3 seed 1 at 1k; b1 and v3, seeds 0-1, at
+# 100k), then hopper seed 0's b2-v3 again, for the curves `earlier/` lacks (4).
 SWEEPS=label-budget SWEEP_VARIANTS=v3 SWEEP_SEEDS=1 LB_POINTS=1000 run sweeps
 SWEEPS=label-budget LB_POINTS=100000 run sweeps
 GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="b2 v1 v2 v3" run grid
