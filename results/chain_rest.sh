@@ -12,13 +12,12 @@ run() { bash results/run_study.sh "$@"; }
 # (The d3rlpy cross-check is complete: every row is in results/crosscheck.csv.)
 # Lane 1 (~4 h): the U-quality sweep (b1 reads no U, so its two runs, one per seed, serve all three
 # points; v3, six runs), then CDS+UDS with the UTDS code's rule on walker2d seed 0.
-( SWEEPS=u-quality run sweeps
+( SWEEPS=u-quality SWEEP_VARIANTS=v3 SWEEP_SEEDS=0 UQ_POINTS=medium,medium-replay run sweeps
+  SWEEPS=u-quality SWEEP_VARIANTS=v3 SWEEP_SEEDS=1 run sweeps
+  SWEEPS=u-quality SWEEP_VARIANTS=b1 run sweeps
   CDS_ENVS=walker2d run cdstop
 ) &
-# Lane 2 (~4 h): the label-budget runs results/ lacks (v3 seed 1 at 1k; b1 and v3, seeds 0-1, at
-# 100k), then hopper seed 0's b2-v3 again, for the curves `earlier/` lacks (4).
-SWEEPS=label-budget SWEEP_VARIANTS=v3 SWEEP_SEEDS=1 LB_POINTS=1000 run sweeps
+# Lane 2 (~2 h): the label-budget runs results/ lacks (b1 and v3, seeds 0-1, at 100k).
 SWEEPS=label-budget LB_POINTS=100000 run sweeps
-GRID_ENVS=hopper GRID_SEEDS=0 GRID_VARIANTS="b2 v1 v2 v3" run grid
 wait
 run report
