@@ -1,7 +1,6 @@
 #!/usr/bin/env bash
-# Session 18's third order (it took over from chain_s18b.sh at 13:10, whose lanes went on: a study run
-# took ~25 min on this machine, not the ~31 planned, so b2/v1's lane would have idled until v2/v3's
-# was done). Each lane waits for the process of chain_s18b's lane it follows (WAIT_A: the b2/v1 grid's
+# Session 18's third order (it took over from chain_s18b.sh at 13:10, whose lanes went on: b2/v1's
+# lane would have idled from its end until v2/v3's was done, since chain_s18b waits for both). Each lane waits for the process of chain_s18b's lane it follows (WAIT_A: the b2/v1 grid's
 # run_study.sh; WAIT_B: the v2/v3 lane), then: after b2/v1, the label-budget runs (v3 seed 1 at 1k,
 # which completes the 1k point; then 100k); after v2/v3, the U-quality sweep's v3 seed 0, b1 after.
 # Then chain_rest.sh, where every run done here is a cache hit.
