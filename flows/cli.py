@@ -223,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--include-at", nargs=2, action="append", default=[], metavar=("POINT", "DIR"),
                      help="also DIR's runs without a sweep point, of this grid's envs, variants and seeds, as runs of the "
                           "sweep point POINT (KEY=VALUE[,KEY=VALUE]), e.g. --include-at data.n_labeled=10000 "
-                          "results/study: a sweep point that is another grid's default; repeatable")
+                          "results/study: a sweep point that is another grid's default (it replaces an --include folder's copy of "
+                          "the same run); repeatable")
     rep.add_argument("--drop-after-collapse", action="store_true",
                      help="the paper's Hopper rule: drop evaluations after a sudden collapse (flows/report.py; off by default)")
     rep.add_argument("--collapse-envs", nargs="+", default=["hopper"], help="envs the rule applies to")

@@ -34,7 +34,9 @@ any other reason (a crash, a kill) are not results and are left out; rerunning t
 `--include DIR` adds the runs of an earlier report folder that this store lacks (a study spread
 over machines, or one that outlived its MLflow store; `report_files.py`); the table marks them.
 `--include-at POINT DIR` adds DIR's runs without a sweep point, of the grid's (env, variant, seed)s,
-as runs of the sweep point POINT: a label-budget sweep's 10k point is the main grid's runs.
+as runs of the sweep point POINT: a label-budget sweep's 10k point is the main grid's runs. Such a
+run replaces an `--include` folder's copy of it (a rerun in the main grid's report reaches the sweep's);
+a run of this store wins over both.
 
 The collapse rule (`collapse=CollapseRule(...)`, off by default) is the paper's treatment of Hopper:
 "we ignore the data points after the sudden decrease". Written out, for the envs it names: smooth a
@@ -395,7 +397,7 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
             i = iqm.get(v)
             desc = VARIANTS[v].description if v in VARIANTS else ""
             per_seed = ", ".join(f"s{r.seed}: " + (f"✗ {r.diverged_at}" if r.diverged else f"{r.final:.1f}")
-                                 + ("†" if r.source else "")
+                                 + (("‡" if r.summary else "†") if r.source else "")
                                  + (f" (cut at eval {r.keep + 1})" if r.keep < len(r.scores) else "") for r in rs)
             lines.append(f"| {v.upper()} {desc} | {len(done)}" + (f" + {n_div} diverged" if n_div else "")
                          + f" | {_mean_std([r.final for r in done])} | "
@@ -407,12 +409,15 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
             notes.append("✗ diverged: training stopped when Q passed `combo.max_abs_q` or a value became non-finite "
                          "(the error is in `runs.csv`); such runs are counted beside the seeds, kept out of the mean, "
                          "std and IQM, and drawn dashed in the curves.")
-        included = [r for rs in by_v.values() for r in rs if r.source]
-        if included:
-            notes.append(f"† read from an earlier report ({', '.join(sorted({f'`{r.source}`' for r in included}))}; "
-                         "`combou report --include`), not from this MLflow store"
-                         + ("; without evaluation rows there, so no curve and no collapse rule"
-                            if any(r.summary for r in included) else "") + ".")
+        for mark, rs, what in (
+                ("†", [r for rs in by_v.values() for r in rs if r.source and not r.summary],
+                 "with its evaluation rows (curve and collapse rule as for the store's runs)"),
+                ("‡", [r for rs in by_v.values() for r in rs if r.summary],
+                 "without evaluation rows there: its final and best as that report had them, no curve and "
+                 "no collapse rule")):
+            if rs:
+                notes.append(f"{mark} read from an earlier report ({', '.join(sorted({f'`{r.source}`' for r in rs}))}; "
+                             f"`combou report --include`), not from this MLflow store, {what}.")
         lines += [""] + notes + ([""] if notes else [])
     return "\n".join(lines)
 
@@ -495,7 +500,8 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
     recs = [r for r in records(tr, children) if len(r.scores) or r.diverged]  # diverged before a first evaluation too
     definition = tr.client.get_run(parent).data.params.get("sweep")
     if include or include_at:  # read before anything is written: `--out` may be one of them
-        recs = recs + included_records(include, {r.ident for r in recs})
+        own = {r.ident for r in recs}
+        recs = recs + included_records(include, own)
         if include_at and not recs:
             raise CombouError(f"grid {parent} in {name!r} has no finished runs with evaluations to report: "
                               "--include-at adds a point to the grid's own runs")
@@ -506,8 +512,11 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
             if not got:
                 raise CombouError(f"--include-at {point_label(point)} {folder}: no run there without a sweep point, "
                                   "of this grid's envs, variants and seeds")
-            have = {r.ident for r in recs}  # the store's run of that point, or the report's own folder's copy
-            recs += [r for r in got if r.ident not in have]
+            # The store's own run of that point wins; otherwise FOLDER's run replaces an `--include`
+            # folder's copy of it, so that a rerun in the other grid's report reaches this one.
+            got = [r for r in got if r.ident not in own]
+            replaced = {r.ident for r in got}
+            recs = [r for r in recs if r.ident not in replaced] + got
         recs = sorted(recs, key=_order)
     if collapse is not None:  # every run with its evaluations, the store's and the included ones
         for r in recs:

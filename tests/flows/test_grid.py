@@ -229,7 +229,12 @@ def test_report_writes_every_evaluation_and_includes_an_earlier_reports_runs(fir
         assert got[(v, 7)]["source"] == str(tmp_path / "b")
         # without: runs.csv's own numbers, as they were
         assert float(got[(v, 8)]["final"]) == pytest.approx(float(row["final"]) + 1000, abs=1e-3)
-    assert "s7: " in md and "†" in md and "so no curve" in md
+    # † for a run read with its evaluation rows, ‡ for one read as its numbers alone, each with its note
+    hop, walk = (next(ln for ln in md.split(f"## {e}")[1].splitlines() if ln.startswith("| B1 "))
+                 for e in ("hopper", "walker2d"))
+    assert "s7: " in hop and "†" in hop and "‡" not in hop and "s8: " in walk and "‡" in walk and "†" not in walk
+    assert f"† read from an earlier report (`{tmp_path / 'b'}`; " in md and "with its evaluation rows" in md
+    assert f"‡ read from an earlier report (`{tmp_path / 'c'}`; " in md and "no curve and no collapse rule" in md
     assert (f"Policies trained on: {2 * len(rows)} runs on {precision.cpu_model()}; {len(rows)} runs on a CPU "
             "not recorded (made before runs recorded it)") in md
     assert {got[(v, 8)]["cpu"] for v in VARIANTS} == {""}

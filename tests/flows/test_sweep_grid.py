@@ -202,6 +202,22 @@ def test_a_sweep_report_takes_another_grids_runs_as_one_of_its_points(n_grid, tm
     assert main(["report", "--name", "t-sweep-n", "--out", str(out), "--include", str(out),
                  "--include-at", "data.n_labeled=1000", str(main_grid)]) == 0
     assert (out / "runs.csv").read_text() == before
+    # ... and once the other grid's runs are rerun (their scores 7 higher), its report's new runs replace
+    # the folder's old copies at that point; the other points keep the store's runs.
+    with open(main_grid / "evals.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(evals[0]))
+        w.writeheader()
+        w.writerows({**e, "sweep": "", "normalized_score": float(e["normalized_score"]) + 7}
+                    for e in evals if e["sweep"] == "data.n_labeled=500")
+    assert main(["report", "--name", "t-sweep-n", "--out", str(out), "--include", str(out),
+                 "--include-at", "data.n_labeled=1000", str(main_grid)]) == 0
+    after = {(r["variant"], r["sweep.data.n_labeled"]): r for r in csv.DictReader(open(out / "runs.csv"))}
+    for r in rows:
+        n = r["sweep.data.n_labeled"]
+        assert float(after[(r["variant"], n)]["final"]) == pytest.approx(float(r["final"]), abs=1e-3)
+        if n == "500":
+            assert float(after[(r["variant"], "1000")]["final"]) == pytest.approx(float(r["final"]) + 7, abs=1e-3)
+    assert len(after) == len(rows) + 2
 
     others = tmp_path / "others"  # only runs this sweep has no (env, variant, seed) for
     others.mkdir()
