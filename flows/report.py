@@ -22,7 +22,8 @@ For a grid with sweep axes (`combou grid --sweep ...`), runs are told apart by t
 `table1.md` has a table per (env, sweep point) and, per env, one table of every point's final score by
 variant; `runs.csv` a `sweep.<key>` column per axis; and per env and axis, `sweep_<env>_<axis>.png`
 plots the final score against the swept value (one line per variant, mean ± std over seeds; log x where
-the values span a decade or more; categorical values, like data sources, in the sweep's order) with
+the values span a decade or more; categorical values, like data sources, in the sweep's order: the
+grid's definition, then its experiment's earlier launches') with
 its numbers in `sweep_<env>.csv`.
 
 A run that diverged (its train_combo stage stopped with a DivergenceError: Q beyond `combo.max_abs_q`
@@ -265,6 +266,14 @@ def collect(name: str, parent_run_id: Optional[str] = None):
     return tr, parent_run_id, list(latest.values())
 
 
+def earlier_definitions(tr: Tracker, parent: str) -> list[str]:
+    """The sweep definitions of the experiment's other grid launches, newest first: the order of a
+    sweep's values when the reported launch ran only some of its points."""
+    grids = tr.client.search_runs([tr.experiment_id], "tags.`combou.role` = 'grid'", max_results=1000,
+                                  order_by=["attributes.start_time DESC"])
+    return [g.data.params["sweep"] for g in grids if g.info.run_id != parent and "sweep" in g.data.params]
+
+
 def _diverged(run) -> bool:
     """A FAILED run whose training stopped on a DivergenceError (a result: the method blew up)."""
     return run.info.status == "FAILED" and "DivergenceError" in run.data.tags.get("combou.error", "")
@@ -481,7 +490,8 @@ def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: t
         ax.set_ylabel("q/push_up")
         ax.set_title(f"{env}: Q at the push-up pairs (± std over seeds)")
     ax.set_xlabel("epoch")
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # runs without Q history (BC, an old report's) draw none
+        ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -526,7 +536,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
         raise CombouError(f"grid {parent} in {name!r} has no finished runs with evaluations to report")
     out = Path(out_dir) if out_dir else combou_home() / "reports" / name
     out.mkdir(parents=True, exist_ok=True)
-    axes = axes_of(recs, definition) if any(r.sweep for r in recs) else []
+    axes = axes_of(recs, [definition, *earlier_definitions(tr, parent)]) if any(r.sweep for r in recs) else []
     md = table_markdown(name, parent, recs, collapse, axes)
     sweep_files: list[Path] = []
     if axes:

@@ -1,8 +1,9 @@
 """The report's sweep part: for a grid with sweep axes, the final score against each swept value.
 
 Runs carry their sweep point as `sweep.<key>` tags (the values as `pipeline.sweep.format_value` writes
-them); the grid's parent run holds the definition (param `sweep`), which fixes the order of the axes and
-of their values. Per env this writes `sweep_<env>_<axis>.png` (one line per variant, or per variant and
+them); each grid's parent run holds its definition (param `sweep`), which fixes the order of the axes and
+of their values: the reported grid's first, then the experiment's earlier launches' (a sweep whose
+remaining points were launched later keeps the order of its first, full launch). Per env this writes `sweep_<env>_<axis>.png` (one line per variant, or per variant and
 value of the other axes, mean ± std over seeds), `sweep_<env>.csv` (the plotted numbers) and a markdown
 table of every point's final score by variant.
 """
@@ -12,7 +13,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -39,19 +40,32 @@ def numeric(values: list[str]) -> Optional[list[float]]:
     return None
 
 
-def axes_of(recs, definition: Optional[str]) -> Axes:
-    """The swept keys and their values: keys in the grid's definition's order, then keys only older
-    or included runs have; an axis of numbers ascending, any other in the definition's order, then
-    values only older or included runs have, by name."""
-    defined: dict = json.loads(definition) if definition else {}
-    keys = [k for k in defined if any(k in r.sweep for r in recs)]
+def merged_order(orders: list[list[str]]) -> list[str]:
+    """One order of every value of `orders`: the first list's, then each later list's values it lacks,
+    each placed before the value that follows it there (at the end if none does)."""
+    out = list(orders[0]) if orders else []
+    for order in orders[1:]:
+        for i, v in enumerate(order):
+            if v in out:
+                continue
+            after = next((w for w in order[i + 1:] if w in out), None)
+            out.insert(out.index(after) if after is not None else len(out), v)
+    return out
+
+
+def axes_of(recs, definitions: Sequence[Optional[str]]) -> Axes:
+    """The swept keys and their values, in the order of `definitions` (sweep definitions as the grids'
+    parents hold them, the reported grid's first; None for a grid without a sweep) merged as
+    `merged_order` does, then keys and values only runs of no definition have (included ones), by name.
+    An axis of numbers is ascending."""
+    defined = [json.loads(d) for d in definitions if d]
+    keys = [k for k in merged_order([list(d) for d in defined]) if any(k in r.sweep for r in recs)]
     keys += sorted({k for r in recs for k in r.sweep} - set(keys))
     out = []
     for k in keys:
         seen = {r.sweep[k] for r in recs if k in r.sweep}
-        order = [format_value(v) for v in defined.get(k, []) if format_value(v) in seen]
-        rest = sorted(seen - set(order))
-        values = order + rest
+        order = [v for v in merged_order([[format_value(x) for x in d.get(k, [])] for d in defined]) if v in seen]
+        values = order + sorted(seen - set(order))
         num = numeric(values)
         out.append((k, [v for _, v in sorted(zip(num, values))] if num is not None else values))
     return out

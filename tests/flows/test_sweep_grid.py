@@ -9,7 +9,7 @@ import pytest
 
 from flows.flows import grid
 from flows.report import collect, records, write_report
-from flows.sweep_report import axes_of, sweep_figure
+from flows.sweep_report import axes_of, merged_order, sweep_figure
 from flows.tracking import Tracker
 from pipeline.store import file_digest
 from pipeline.sweep import load_sweep
@@ -139,7 +139,7 @@ def test_the_report_plots_final_score_against_the_swept_value(cql_grid, n_grid, 
             (v, x) for v in ("b1", "v3") for x in (("0.5", "2.0") if key == "combo.cql_weight" else ("500", "5000")))
         tr, parent, children = collect(name)
         recs = [r for r in records(tr, children) if key in r.sweep]
-        axes = axes_of(recs, tr.client.get_run(parent).data.params.get("sweep"))
+        axes = axes_of(recs, [tr.client.get_run(parent).data.params.get("sweep")])
         fig = sweep_figure(recs, "hopper", key, axes)
         ax = fig.axes[0]
         lines = ax.get_lines()
@@ -242,3 +242,37 @@ def test_a_sweep_report_takes_another_grids_runs_as_one_of_its_points(n_grid, tm
     err = capsys.readouterr().err.strip()
     assert "in 't-sweep-none' has no finished runs with evaluations to report: --include-at adds a point" in err, err
     assert not (tmp_path / "none").exists()
+
+
+def test_a_categorical_axis_keeps_the_first_launchs_order_when_a_later_one_ran_some_points(home, tmp_path):
+    """A U-quality sweep launched over random, medium, medium-replay, then again over its two unfinished
+    points: the report's axis stays random, medium, medium-replay (not the later launch's order followed
+    by the rest by name). The runs are made with the MLflow client: the order is the report's alone."""
+    import json
+
+    assert merged_order([["m", "mr"], ["r", "m", "mr"], ["x", "r"]]) == ["x", "r", "m", "mr"]
+    assert merged_order([["b"], ["a", "c"]]) == ["b", "a", "c"] and merged_order([]) == []
+    tr = Tracker("t-sweep-order")
+    key = "data.unlabeled_source"
+    for values in (["random", "medium", "medium-replay"], ["medium", "medium-replay"]):
+        parent = tr.client.create_run(tr.experiment_id, tags={"combou.role": "grid"}).info.run_id
+        tr.client.log_param(parent, "sweep", json.dumps({key: values}))
+        for v in values[-2:] if len(values) == 2 else values[:1]:  # the first launch finished random only
+            run = tr.client.create_run(tr.experiment_id, tags={
+                "combou.role": "run", "mlflow.parentRunId": parent, "env": "hopper", "variant": "v3", "seed": "0",
+                f"sweep.{key}": v}).info.run_id
+            for epoch, score in ((1, 10.0), (2, 20.0 + len(v))):
+                tr.client.log_metric(run, "eval/normalized_score", score, step=epoch)
+            tr.client.set_terminated(run)
+    out = tmp_path / "r"
+    write_report("t-sweep-order", str(out))
+    assert [r[f"sweep.{key}"] for r in csv.DictReader(open(out / "sweep_hopper.csv"))] == [
+        "random", "medium", "medium-replay"]
+    table = (out / "table1.md").read_text()
+    assert table.index(f"## hopper: {key}=random") < table.index(f"## hopper: {key}=medium\n") < table.index(
+        f"## hopper: {key}=medium-replay")
+    # on the later launch's definition alone, the old reading: its order, then the rest by name
+    tr_, parent, children = collect("t-sweep-order")
+    recs = records(tr_, children)
+    assert axes_of(recs, [tr_.client.get_run(parent).data.params["sweep"]]) == [
+        (key, ["medium", "medium-replay", "random"])]
