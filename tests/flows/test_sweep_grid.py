@@ -152,6 +152,9 @@ def test_the_report_plots_final_score_against_the_swept_value(cql_grid, n_grid, 
         assert (ax.get_xscale() == "log") == log_x  # 500 to 5000 spans a decade; 0.5 to 2 does not
         table = (out / "table1.md").read_text()
         assert f"## hopper: {key}=" in table and "## Sweep: final score at every point" in table
+        overview = table.split("## Sweep: final score at every point")[1]
+        cells = [c.strip() for ln in overview.splitlines() if ln.startswith(f"| {key}=") for c in ln.split("|")[2:-1]]
+        assert len(cells) == 4 and all(c.endswith(" (1)") and "±" not in c for c in cells), cells  # one seed each
         runs_csv = list(csv.DictReader(open(out / "runs.csv")))
         assert sum(bool(r[f"sweep.{key}"]) for r in runs_csv) == 4  # (t-sweep-cql also has one unswept run)
 
