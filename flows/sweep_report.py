@@ -1,11 +1,12 @@
 """The report's sweep part: for a grid with sweep axes, the final score against each swept value.
 
 Runs carry their sweep point as `sweep.<key>` tags (the values as `pipeline.sweep.format_value` writes
-them); each grid's parent run holds its definition (param `sweep`), which fixes the order of the axes and
-of their values: the reported grid's first, then the experiment's earlier launches' (a sweep whose
-remaining points were launched later keeps the order of its first, full launch). Per env this writes `sweep_<env>_<axis>.png` (one line per variant, or per variant and
-value of the other axes, mean ± std over seeds), `sweep_<env>.csv` (the plotted numbers) and a markdown
-table of every point's final score by variant.
+them); each grid's parent run holds its definition (param `sweep`), which fixes the order of the axes
+and of their values: the reported grid's first, then the experiment's earlier launches' (a sweep whose
+remaining points were launched later keeps the order of its first, full launch). Per env this writes
+`sweep_<env>_<axis>.png` (one line per variant, or per variant and value of the other axes, mean ± std
+over seeds), `sweep_<env>.csv` (the plotted numbers) and a markdown table of every point's final score
+by variant.
 """
 
 from __future__ import annotations
