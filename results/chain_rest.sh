@@ -10,15 +10,14 @@ cd "$(dirname "$0")/.."
 export STUDY="${STUDY:-$HOME/combou-study}" WORKERS=1
 run() { bash results/run_study.sh "$@"; }
 # (The d3rlpy cross-check is complete: every row is in results/crosscheck.csv.)
-# Lane 1 (~3 h): the U-quality sweep's v3 runs results/ lacks (seed 0 at medium and medium-replay,
-# seed 1 at all three points), then CDS+UDS with the UTDS code's rule on walker2d seed 0.
-( SWEEPS=u-quality SWEEP_VARIANTS=v3 SWEEP_SEEDS=0 UQ_POINTS=medium,medium-replay run sweeps
-  SWEEPS=u-quality SWEEP_VARIANTS=v3 SWEEP_SEEDS=1 run sweeps
+# Lane 1 (~2 h): the U-quality sweep's v3 seed 1 at all three points (seed 0's are in results/), then
+# CDS+UDS with the UTDS code's rule on walker2d seed 0.
+( SWEEPS=u-quality SWEEP_VARIANTS=v3 SWEEP_SEEDS=1 run sweeps
   CDS_ENVS=walker2d run cdstop
 ) &
-# Lane 2 (~3 h): the label-budget runs results/ lacks (b1 and v3, seeds 0-1, at 100k), then the
-# U-quality sweep's b1 (b1 reads no U, so its two runs, one per seed, serve all three points).
-( SWEEPS=label-budget LB_POINTS=100000 run sweeps
+# Lane 2 (~2 h): the label-budget v3 runs at 100k (b1's are in results/), then the U-quality sweep's
+# b1 (b1 reads no U, so its two runs, one per seed, serve all three points).
+( SWEEPS=label-budget SWEEP_VARIANTS=v3 LB_POINTS=100000 run sweeps
   SWEEPS=u-quality SWEEP_VARIANTS=b1 run sweeps
 ) &
 wait
