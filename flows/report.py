@@ -156,6 +156,12 @@ class RunRecord:
         return bool(self.error)
 
     @property
+    def origin_mark(self) -> str:
+        """Table 1's mark of where the run was read: '' from this store, † from an earlier report with its
+        evaluation rows, ‡ from one without them (its numbers alone)."""
+        return "" if not self.source else "‡" if self.summary else "†"
+
+    @property
     def diverged_at(self) -> str:
         m = re.search(r"diverged at epoch (\d+)", self.error)
         return f"diverged at epoch {m.group(1)}" if m else "diverged"
@@ -363,7 +369,7 @@ def _paper_cell(p) -> str:
     return f"{p[0]:.1f} ± {p[1]:.1f}" if p[1] is not None else f"{p[0]:.1f}*"
 
 
-def _mean_std(vals: list[float]) -> str:
+def mean_std(vals: list[float]) -> str:
     """mean ± std over seeds; one seed's value alone (a std of 0.0 would read as a measured spread)."""
     if len(vals) == 1:
         return f"{vals[0]:.1f}"
@@ -406,27 +412,25 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
             i = iqm.get(v)
             desc = VARIANTS[v].description if v in VARIANTS else ""
             per_seed = ", ".join(f"s{r.seed}: " + (f"✗ {r.diverged_at}" if r.diverged else f"{r.final:.1f}")
-                                 + (("‡" if r.summary else "†") if r.source else "")
+                                 + r.origin_mark
                                  + (f" (cut at eval {r.keep + 1})" if r.keep < len(r.scores) else "") for r in rs)
             lines.append(f"| {v.upper()} {desc} | {len(done)}" + (f" + {n_div} diverged" if n_div else "")
-                         + f" | {_mean_std([r.final for r in done])} | "
+                         + f" | {mean_std([r.final for r in done])} | "
                          f"{f'{i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}]' if i and len(done) > 1 else '—'} | "
-                         f"{_mean_std([r.best for r in done])} | "
+                         f"{mean_std([r.best for r in done])} | "
                          f"{_paper_cell(p)} | {per_seed} |")
         notes = [f"\\* {note}." for (pe, pv), note in PAPER_NOTES.items() if pe == e and pv in by_v]
         if any(r.diverged for rs in by_v.values() for r in rs):
             notes.append("✗ diverged: training stopped when Q passed `combo.max_abs_q` or a value became non-finite "
                          "(the error is in `runs.csv`); such runs are counted beside the seeds, kept out of the mean, "
                          "std and IQM, and drawn dashed in the curves.")
-        for mark, rs, what in (
-                ("†", [r for rs in by_v.values() for r in rs if r.source and not r.summary],
-                 "with its evaluation rows (curve and collapse rule as for the store's runs)"),
-                ("‡", [r for rs in by_v.values() for r in rs if r.summary],
-                 "without evaluation rows there: its final and best as that report had them, no curve and "
-                 "no collapse rule")):
-            if rs:
-                notes.append(f"{mark} read from an earlier report ({', '.join(sorted({f'`{r.source}`' for r in rs}))}; "
-                             f"`combou report --include`), not from this MLflow store, {what}.")
+        for mark, what in (("†", "with its evaluation rows (curve and collapse rule as for the store's runs)"),
+                           ("‡", "without evaluation rows there: its final and best as that report had them, "
+                                 "no curve and no collapse rule")):
+            sources = sorted({f"`{r.source}`" for rs in by_v.values() for r in rs if r.origin_mark == mark})
+            if sources:
+                notes.append(f"{mark} read from an earlier report ({', '.join(sources)}; `combou report --include`), "
+                             f"not from this MLflow store, {what}.")
         lines += [""] + notes + ([""] if notes else [])
     return "\n".join(lines)
 

@@ -99,6 +99,7 @@ def _stats(rs) -> tuple[float, float, float, float]:
 def overview_markdown(recs, axes: Axes) -> str:
     """Per env: every sweep point's final score by variant (mean ± std over seeds, seeds in brackets;
     one seed's value alone)."""
+    from .report import mean_std  # report imports this module at its top
     variants = sorted({r.variant for r in recs}, key=variant_order)
     described = "; ".join(f"`{k}` = " + ", ".join(v) for k, v in axes)
     lines = ["## Sweep: final score at every point", "",
@@ -111,9 +112,7 @@ def overview_markdown(recs, axes: Axes) -> str:
             cells = []
             for v in variants:
                 rs = [r for r in recs if r.env == e and r.point == p and r.variant == v]
-                fin = [r.final for r in rs]  # one seed: its value alone (a std of 0.0 would read as a spread)
-                cells.append(f"{np.mean(fin):.1f}" + (f" ± {np.std(fin):.1f}" if len(fin) > 1 else "") + f" ({len(fin)})"
-                             if rs else "—")
+                cells.append(f"{mean_std([r.final for r in rs])} ({len(rs)})" if rs else "—")
             lines.append(f"| {p or '(no sweep)'} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)

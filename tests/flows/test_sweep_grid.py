@@ -257,10 +257,12 @@ def test_a_categorical_axis_keeps_the_first_launchs_order_when_a_later_one_ran_s
     assert merged_order([["b"], ["a", "c"]]) == ["b", "a", "c"] and merged_order([]) == []
     tr = Tracker("t-sweep-order")
     key = "data.unlabeled_source"
-    for values in (["random", "medium", "medium-replay"], ["medium", "medium-replay"]):
+    # (the launch's definition, the points it finished): the first finished random only
+    for values, finished in ((["random", "medium", "medium-replay"], ["random"]),
+                             (["medium", "medium-replay"], ["medium", "medium-replay"])):
         parent = tr.client.create_run(tr.experiment_id, tags={"combou.role": "grid"}).info.run_id
         tr.client.log_param(parent, "sweep", json.dumps({key: values}))
-        for v in values[-2:] if len(values) == 2 else values[:1]:  # the first launch finished random only
+        for v in finished:
             run = tr.client.create_run(tr.experiment_id, tags={
                 "combou.role": "run", "mlflow.parentRunId": parent, "env": "hopper", "variant": "v3", "seed": "0",
                 f"sweep.{key}": v}).info.run_id
