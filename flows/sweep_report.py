@@ -5,7 +5,7 @@ them); each grid's parent run holds its definition (param `sweep`), which fixes 
 and of their values: the reported grid's first, then the experiment's earlier launches' (a sweep whose
 remaining points were launched later keeps the order of its first, full launch). Per env this writes
 `sweep_<env>_<axis>.png` (one line per variant, or per variant and value of the other axes, mean ± std
-over seeds), `sweep_<env>.csv` (the plotted numbers) and a markdown table of every point's final score
+over seeds and each seed's final), `sweep_<env>.csv` (the plotted numbers) and a markdown table of every point's final score
 by variant.
 """
 
@@ -120,7 +120,8 @@ def overview_markdown(recs, axes: Axes) -> str:
 
 def sweep_figure(recs, env: str, key: str, axes: Axes):
     """The figure of final score against `key`'s values on `env`: one line per variant (and per value
-    of the other axes), mean ± std over seeds as a band. The caller saves and closes it."""
+    of the other axes), mean ± std over seeds as a band, and each seed's final as a cross. The caller
+    saves and closes it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -137,19 +138,23 @@ def sweep_figure(recs, env: str, key: str, axes: Axes):
     for variant in sorted({r.variant for r in mine}, key=variant_order):
         rv = [r for r in mine if r.variant == variant]
         for rest in sorted({tuple(r.sweep.get(k, "") for k in others) for r in rv}):
-            xs, means, stds, ns = [], [], [], []
+            xs, means, stds, ns, seed_x, seed_y = [], [], [], [], [], []
             for v in values:
                 rs = [r for r in rv if r.sweep[key] == v and tuple(r.sweep.get(k, "") for k in others) == rest]
                 if rs:
                     m, s, _, _ = _stats(rs)
                     xs.append(x_of[v]), means.append(m), stds.append(s), ns.append(len(rs))
+                    seed_x += [x_of[v]] * len(rs)
+                    seed_y += [r.final for r in rs]
             if not xs:
                 continue
             desc = VARIANTS[variant].description if variant in VARIANTS else ""
             label = f"{variant.upper()} {desc}".strip() + "".join(f", {k.rsplit('.', 1)[-1]}={x}" for k, x in zip(others, rest))
             m, s = np.array(means), np.array(stds)
-            ax.plot(xs, m, marker="o", label=f"{label} (n={min(ns)}-{max(ns)})" if min(ns) != max(ns) else f"{label} (n={ns[0]})")
-            ax.fill_between(xs, m - s, m + s, alpha=0.2)
+            (line,) = ax.plot(xs, m, marker="o", label=f"{label} (n={min(ns)}-{max(ns)})" if min(ns) != max(ns) else f"{label} (n={ns[0]})")
+            ax.fill_between(xs, m - s, m + s, alpha=0.2, color=line.get_color())
+            # every seed's own final too: with two or three seeds a band alone hides how they differ
+            ax.scatter(seed_x, seed_y, marker="x", s=24, color=line.get_color(), zorder=3)
     if num is not None and min(num) > 0 and max(num) / min(num) >= 10:
         ax.set_xscale("log")
     if num is None:
@@ -159,7 +164,7 @@ def sweep_figure(recs, env: str, key: str, axes: Axes):
         ax.minorticks_off()
     ax.set_xlabel(key)
     ax.set_ylabel(f"final {unit_of(mine, env)}")
-    ax.set_title(f"{env}: final score against {key} (mean ± std over seeds)")
+    ax.set_title(f"{env}: final score against {key}\nline and band: mean ± std over seeds; ×: each seed", fontsize=10)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()

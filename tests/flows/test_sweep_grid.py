@@ -5,6 +5,9 @@ import csv
 import os
 from collections import Counter
 
+import matplotlib.collections
+import matplotlib.colors
+import numpy as np
 import pytest
 
 from flows.flows import grid
@@ -149,6 +152,15 @@ def test_the_report_plots_final_score_against_the_swept_value(cql_grid, n_grid, 
             finals = {r.sweep[key]: r.final for r in recs if r.variant == variant}
             expect = [finals[v] for v in dict(axes)[key]]
             assert list(ln.get_ydata()) == pytest.approx(expect)  # one seed: the mean is the run's final
+        # each seed's own final as a cross in its line's colour, at its swept value
+        scatters = [c for c in ax.collections if isinstance(c, matplotlib.collections.PathCollection)]
+        crosses = {ln.get_label().split()[0].lower(): c for ln, c in zip(lines, scatters, strict=True)}
+        x_of = dict(zip(dict(axes)[key], lines[0].get_xdata()))
+        for variant, c in crosses.items():
+            expect = sorted((float(x_of[r.sweep[key]]), r.final) for r in recs if r.variant == variant)
+            assert np.allclose(sorted(map(tuple, c.get_offsets().tolist())), expect)
+            assert tuple(c.get_facecolor()[0][:3]) == pytest.approx(matplotlib.colors.to_rgb(
+                next(ln for ln in lines if ln.get_label().lower().startswith(variant)).get_color()))
         assert (ax.get_xscale() == "log") == log_x  # 500 to 5000 spans a decade; 0.5 to 2 does not
         table = (out / "table1.md").read_text()
         assert f"## hopper: {key}=" in table and "## Sweep: final score at every point" in table
