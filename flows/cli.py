@@ -7,6 +7,7 @@ import contextlib
 import logging
 import os
 import sys
+from collections import Counter
 from typing import Optional
 
 from . import configure_environment
@@ -76,6 +77,12 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _add_dry_run_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dry-run", action="store_true",
+                   help="say what would run (per run, each stage not cached: to compute, or resumes at epoch N) "
+                        "and run nothing")
+
+
 def _check_home() -> None:
     from pipeline.store import combou_home
 
@@ -105,13 +112,32 @@ def _print_outcome(out) -> int:
     return 0
 
 
+def _print_dry_run(name: str, planned) -> int:
+    """Per run, the stages that would not come from the cache; then the unique stage calls by state."""
+    from pipeline.stages import CALL_STATES
+
+    print(f"dry run of grid {name}: {len(planned)} run(s); nothing was computed, written or started")
+    kinds = {}
+    for r in planned:
+        point = f" {r.sweep}" if r.sweep else ""
+        todo = [f"{c.stage} {state}" for c, state in r.states if state.kind != "cached"]
+        print(f"  {r.env} {r.variant} seed {r.seed}{point}: " + ("; ".join(todo) if todo else "every stage cached"))
+        kinds.update({c.key: state.kind for c, state in r.states})
+    counts = Counter(kinds.values())
+    print(f"stage calls: {len(kinds)} (a shared one once): "
+          + ", ".join(f"{counts[k]} {k}" for k in CALL_STATES if counts[k]))
+    return 0
+
+
 def cmd_grid(args) -> int:
-    from .flows import grid
+    from .flows import dry_run, grid
 
     sweeping = args.command == "grid"  # `run` is one point: no sweeps
     cfg = _config(args, sweep_ok=sweeping)
     sweep = _sweep(args, cfg) if sweeping else None
     envs, variants, seeds = _envs(args.envs), _variants(args.variants), _seeds(args.seeds)
+    if args.dry_run:
+        return _print_dry_run(args.name, dry_run(cfg, envs, variants, seeds, sweep))
     _check_home()
     out = grid(cfg, envs, variants, seeds, name=args.name, runner=args.runner, workers=args.workers,
                address=args.address, progress=not args.quiet, sweep=sweep)
@@ -189,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--name", default="combou", help="MLflow experiment (grid name)")
     _add_config_args(r)
+    _add_dry_run_arg(r)
     r.set_defaults(func=cmd_run)
 
     g = sub.add_parser("grid", help="a variant x env x seed grid")
@@ -200,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a config key as one more grid axis, e.g. data.n_labeled=1000,10000,100000 (repeatable: "
                         "the product of all; also a [sweep] table in --config)")
     _add_config_args(g)
+    _add_dry_run_arg(g)
     g.set_defaults(func=cmd_grid)
 
     s = sub.add_parser("stage", help="rerun one stage from cache (and, with --downstream, what depends on it)")

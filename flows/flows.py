@@ -31,8 +31,9 @@ from combou_core.envs import short_name  # noqa: E402
 from combou_core.errors import CombouError  # noqa: E402
 from combou_core.variants import VARIANTS, VariantSpec, family  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
-from pipeline.stages import (POLICY_STAGES, TRAINING_STAGES, StageCall, StageContext, calls_of, plan_calls,  # noqa: E402
-                             plan_run, policy_call, run_stage, stage_precision)
+from pipeline.remote import mirror_from_env  # noqa: E402
+from pipeline.stages import (POLICY_STAGES, TRAINING_STAGES, CallState, StageCall, StageContext, call_state,  # noqa: E402
+                             calls_of, plan_calls, plan_run, policy_call, run_stage, stage_precision)
 from pipeline.sweep import Sweep, SweepPoint  # noqa: E402
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 
@@ -164,6 +165,31 @@ def _plan_grid(points: list[SweepPoint], envs: list[str], variants: list[str], s
                 raise
             raise type(err)(f"sweep point {p.suffix}: {err}") from None
     return plans
+
+
+@dataclass
+class PlannedRun:
+    env: str
+    variant: str
+    seed: int
+    sweep: str
+    """The run's sweep point ('n_labeled=1000'), '' without a sweep."""
+    states: list[tuple[StageCall, CallState]]
+    """Each of its stage calls once, inputs first, with what running it would do now."""
+
+
+def dry_run(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[int],
+            sweep: Optional[Sweep] = None) -> list[PlannedRun]:
+    """What `grid` would do with these arguments, planned as it plans (bad input fails the same way)
+    and read from the store without computing, writing or starting anything."""
+    store = ArtifactStore()
+    remote = mirror_from_env(store)
+    points = (sweep or Sweep()).points(cfg)
+    out = []
+    for (e, v, s, i), calls in _plan_grid(points, envs, variants, seeds, store).items():
+        unique = {c.key: c for c in plan_calls(calls)}  # a call reached twice (L's split) is listed once
+        out.append(PlannedRun(e, v, s, points[i].suffix, [(c, call_state(c, store, remote)) for c in unique.values()]))
+    return out
 
 
 def _require_gl() -> None:

@@ -542,6 +542,38 @@ def plan_calls(calls: dict[str, StageCall]) -> Iterator[StageCall]:
             yield from calls[stage].walk()
 
 
+CALL_STATES = ("cached", "in the mirror", "resumes", "to compute")
+
+
+@dataclass(frozen=True)
+class CallState:
+    """What running a stage call would do now (`call_state`): one of CALL_STATES, and for "resumes"
+    the epoch its checkpoint holds (None where the checkpoint does not load)."""
+    kind: str
+    epoch: Optional[int] = None
+
+    def __str__(self) -> str:
+        if self.kind != "resumes":
+            return self.kind
+        return f"resumes at epoch {self.epoch}" if self.epoch is not None else "resumes from a checkpoint that does not load"
+
+
+def call_state(call: StageCall, store: ArtifactStore, remote=None) -> CallState:
+    """Read without writing anything: in the store; in COMBOU_REMOTE's mirror (pulled, not computed);
+    an unfinished run's checkpoint in its scratch directory (loaded weights-only for its epoch); or none."""
+    if store.get(call.stage, call.key, verify=False) is not None:  # verify=False: no hashing, no moving aside
+        return CallState("cached")
+    if remote is not None and remote.has(call.stage, call.key):
+        return CallState("in the mirror")
+    ckpt = store.root / "scratch" / call.stage / call.key / "checkpoint.pt"  # (scratch_dir would create it)
+    if not ckpt.exists():
+        return CallState("to compute")
+    try:
+        return CallState("resumes", int(safe_load(ckpt)["epoch"]))
+    except Exception:  # noqa: BLE001  the stage itself reports an unreadable checkpoint; this only says so
+        return CallState("resumes")
+
+
 # --- running -------------------------------------------------------------------------------------
 @contextmanager
 def _file_lock(path: Path):

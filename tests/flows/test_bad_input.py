@@ -64,6 +64,8 @@ CASES = [
     ("sweep-replay-too-small", ["grid", "--sweep", "data.unlabeled_source=random,medium-replay", "--set",
                                 "data.n_unlabeled=50000000"], "sweep point unlabeled_source=medium-replay: data.unlabeled_source "
                                 "medium-replay with data.n_unlabeled 50000000: medium-replay for Hopper-v5 holds 62000"),
+    ("dry-run-replay-too-small", ["grid", "--dry-run", "--set", "data.unlabeled_source=medium-replay", "--set",
+                                  "data.n_unlabeled=50000000"], "medium-replay for Hopper-v5 holds 62000"),
 ]
 
 

@@ -293,3 +293,48 @@ def test_a_categorical_axis_keeps_the_first_launchs_order_when_a_later_one_ran_s
     recs = records(tr_, children)
     assert axes_of(recs, [tr_.client.get_run(parent).data.params["sweep"]]) == [
         (key, ["medium", "medium-replay", "random"])]
+
+
+def _file_states(d):
+    return {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in d.rglob("*") if p.is_file()}
+
+
+def test_a_dry_run_says_what_would_run_and_runs_nothing(n_grid, smoke_cfg, home, capsys):
+    """`--dry-run` on the n_labeled sweep: its runs all cached; a new seed's stages to compute, its
+    COMBO resuming from a checkpoint put in its scratch directory; no file of the home written."""
+    from combou_core.checkpoint import atomic_save
+    from combou_core.variants import VARIANTS
+    from flows.cli import main
+    from flows.flows import dry_run
+    from pipeline.stages import calls_of, plan_run
+    from pipeline.store import ArtifactStore
+
+    sweep = load_sweep(sweeps=("data.n_labeled=500,5000",))
+    at_5000 = sweep.points(smoke_cfg)[1].config
+    combo = next(iter(calls_of(plan_run(at_5000, "hopper", VARIANTS["v3"], 9, ArtifactStore()), "train_combo").values()))
+    ckpt = home / "scratch" / "train_combo" / combo.key / "checkpoint.pt"
+    ckpt.parent.mkdir(parents=True)
+    atomic_save({"epoch": 3, "step": 30}, ckpt)
+    before = _file_states(home)
+    argv = ["grid", "--envs", "hopper", "--variants", "b1", "v3", "--name", "t-sweep-n", "--sweep",
+            "data.n_labeled=500,5000", "--quiet", "--dry-run", "--seeds"]
+    assert main(argv + ["8"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "dry run of grid t-sweep-n: 4 run(s); nothing was computed, written or started"
+    assert sorted(lines[1:5]) == sorted(f"  Hopper-v5 {v} seed 8 n_labeled={n}: every stage cached"
+                                        for v in ("b1", "v3") for n in (500, 5000))
+    assert lines[5].startswith("stage calls: ") and lines[5].endswith(" cached")  # and nothing else
+    assert main(argv + ["9"]) == 0
+    out = capsys.readouterr().out
+    assert ("Hopper-v5 v3 seed 9 n_labeled=5000: train_dynamics to compute; train_reward to compute; "
+            "label_unlabeled to compute; train_combo resumes at epoch 3; evaluate to compute") in out
+    assert ("Hopper-v5 b1 seed 9 n_labeled=500: train_dynamics to compute; train_reward to compute; "
+            "train_combo to compute; evaluate to compute") in out
+    # seed 9's models: P[L] (b1) and P[L+U] (v3) at each point, and one R[L] (both read it) at each; the
+    # data is the sweep's, cached
+    planned = dry_run(smoke_cfg, ["hopper"], ["b1", "v3"], [9], sweep)
+    kinds = Counter({c.key: (c.stage, s.kind) for r in planned for c, s in r.states}.values())
+    assert kinds[("train_combo", "resumes")] == 1 and kinds[("train_combo", "to compute")] == 3
+    assert kinds[("train_dynamics", "to compute")] == 4 and kinds[("train_reward", "to compute")] == 2
+    assert {k for stage, k in kinds if stage in ("dataset", "split")} == {"cached"}
+    assert _file_states(home) == before  # no artifact, MLflow run, lock or Prefect file

@@ -119,3 +119,29 @@ def test_a_second_store_pulls_every_stage_from_the_mirror(tmp_path, monkeypatch)
     combo_a = ArtifactStore(tmp_path / "a").get("train_combo", results["a"][-2].key)
     combo_b = ArtifactStore(tmp_path / "b").get("train_combo", results["b"][-2].key)
     assert combo_a.file("history.json").read_text() == combo_b.file("history.json").read_text()
+
+
+def test_call_state_reads_the_store_the_mirror_and_checkpoints_and_writes_nothing(tmp_path, url):
+    """What a dry run reports for a call: cached locally, in the mirror (pushed by another machine),
+    resuming at its checkpoint's epoch (or from one that does not load), or to compute."""
+    from combou_core.checkpoint import atomic_save
+    from pipeline.stages import StageCall, call_state
+
+    here, there = ArtifactStore(tmp_path / "here"), ArtifactStore(tmp_path / "there")
+    call = StageCall("train_combo", {"a": 1})
+    mirror = RemoteMirror(url, here)
+    assert str(call_state(call, here, mirror)) == "to compute"
+    ckpt = tmp_path / "here" / "scratch" / "train_combo" / call.key / "checkpoint.pt"
+    ckpt.parent.mkdir(parents=True)
+    atomic_save({"epoch": 7}, ckpt)
+    assert str(call_state(call, here, mirror)) == "resumes at epoch 7"
+    ckpt.write_bytes(b"not a checkpoint")
+    state = call_state(call, here, mirror)
+    assert (state.kind, state.epoch, str(state)) == ("resumes", None, "resumes from a checkpoint that does not load")
+    _make(there, key=call.key)
+    assert RemoteMirror(url, there).push("train_combo", call.key)
+    files = sorted(p for p in (tmp_path / "here").rglob("*"))
+    assert str(call_state(call, here, mirror)) == "in the mirror"
+    assert str(call_state(call, here)) == "resumes from a checkpoint that does not load"  # no mirror given
+    assert sorted(p for p in (tmp_path / "here").rglob("*")) == files  # nothing pulled
+    assert str(call_state(call, there, mirror)) == "cached"
