@@ -301,20 +301,29 @@ def _file_states(d):
 
 def test_a_dry_run_says_what_would_run_and_runs_nothing(n_grid, smoke_cfg, home, capsys):
     """`--dry-run` on the n_labeled sweep: its runs all cached; a new seed's stages to compute, its
-    COMBO resuming from a checkpoint put in its scratch directory; no file of the home written."""
+    COMBO resuming from a checkpoint put in its scratch directory; no file of the home written. (Seed
+    11: no test trains it.)"""
     from combou_core.checkpoint import atomic_save
     from combou_core.variants import VARIANTS
-    from flows.cli import main
-    from flows.flows import dry_run
     from pipeline.stages import calls_of, plan_run
     from pipeline.store import ArtifactStore
 
     sweep = load_sweep(sweeps=("data.n_labeled=500,5000",))
     at_5000 = sweep.points(smoke_cfg)[1].config
-    combo = next(iter(calls_of(plan_run(at_5000, "hopper", VARIANTS["v3"], 9, ArtifactStore()), "train_combo").values()))
+    combo = next(iter(calls_of(plan_run(at_5000, "hopper", VARIANTS["v3"], 11, ArtifactStore()), "train_combo").values()))
     ckpt = home / "scratch" / "train_combo" / combo.key / "checkpoint.pt"
     ckpt.parent.mkdir(parents=True)
     atomic_save({"epoch": 3, "step": 30}, ckpt)
+    try:
+        _check_dry_runs(smoke_cfg, sweep, home, capsys)
+    finally:  # a stand-in, not a checkpoint a trainer could resume from
+        ckpt.unlink()
+
+
+def _check_dry_runs(smoke_cfg, sweep, home, capsys):
+    from flows.cli import main
+    from flows.flows import dry_run
+
     before = _file_states(home)
     argv = ["grid", "--envs", "hopper", "--variants", "b1", "v3", "--name", "t-sweep-n", "--sweep",
             "data.n_labeled=500,5000", "--quiet", "--dry-run", "--seeds"]
@@ -324,15 +333,15 @@ def test_a_dry_run_says_what_would_run_and_runs_nothing(n_grid, smoke_cfg, home,
     assert sorted(lines[1:5]) == sorted(f"  Hopper-v5 {v} seed 8 n_labeled={n}: every stage cached"
                                         for v in ("b1", "v3") for n in (500, 5000))
     assert lines[5].startswith("stage calls: ") and lines[5].endswith(" cached")  # and nothing else
-    assert main(argv + ["9"]) == 0
+    assert main(argv + ["11"]) == 0
     out = capsys.readouterr().out
-    assert ("Hopper-v5 v3 seed 9 n_labeled=5000: train_dynamics to compute; train_reward to compute; "
+    assert ("Hopper-v5 v3 seed 11 n_labeled=5000: train_dynamics to compute; train_reward to compute; "
             "label_unlabeled to compute; train_combo resumes at epoch 3; evaluate to compute") in out
-    assert ("Hopper-v5 b1 seed 9 n_labeled=500: train_dynamics to compute; train_reward to compute; "
+    assert ("Hopper-v5 b1 seed 11 n_labeled=500: train_dynamics to compute; train_reward to compute; "
             "train_combo to compute; evaluate to compute") in out
-    # seed 9's models: P[L] (b1) and P[L+U] (v3) at each point, and one R[L] (both read it) at each; the
+    # seed 11's models: P[L] (b1) and P[L+U] (v3) at each point, and one R[L] (both read it) at each; the
     # data is the sweep's, cached
-    planned = dry_run(smoke_cfg, ["hopper"], ["b1", "v3"], [9], sweep)
+    planned = dry_run(smoke_cfg, ["hopper"], ["b1", "v3"], [11], sweep)
     kinds = Counter({c.key: (c.stage, s.kind) for r in planned for c, s in r.states}.values())
     assert kinds[("train_combo", "resumes")] == 1 and kinds[("train_combo", "to compute")] == 3
     assert kinds[("train_dynamics", "to compute")] == 4 and kinds[("train_reward", "to compute")] == 2
