@@ -5,8 +5,8 @@ them); each grid's parent run holds its definition (param `sweep`), which fixes 
 and of their values: the reported grid's first, then the experiment's earlier launches' (a sweep whose
 remaining points were launched later keeps the order of its first, full launch). Per env this writes
 `sweep_<env>_<axis>.png` (one line per variant, or per variant and value of the other axes, mean ± std
-over seeds and each seed's final), `sweep_<env>.csv` (the plotted numbers) and a markdown table of every point's final score
-by variant.
+over seeds and each seed's final), `sweep_<env>.csv` (the plotted numbers) and a markdown table of
+every point's final score by variant.
 """
 
 from __future__ import annotations
