@@ -62,6 +62,8 @@ log = logging.getLogger("combou")
 STAGE_ORDER = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "train_bc",
                "evaluate", "render")
 FINAL_STAGES = ("evaluate", "render")  # the stages nothing reads: a run is done when they are
+CHECKPOINT = "checkpoint.pt"
+"""The file in a stage's scratch directory that an interrupted training stage resumes from."""
 POLICY_STAGES = ("train_combo", "train_bc")
 """The stages that train a run's policy (one per plan): the run's MLflow identity and live metrics."""
 
@@ -203,7 +205,7 @@ def _compute_ensemble(target: str, name: str):
         torch.manual_seed(c["seed"])  # the initial weights are part of the experiment, not of process history
         model = ProbabilisticEnsemble(x.shape[1], y.shape[1], EnsembleConfig.from_dict(c["model"])).to(ctx.device)
         history: list[dict] = []
-        epochs = _progress(lambda: train_ensemble(model, x, y, src, seed=c["seed"], checkpoint=scratch / "checkpoint.pt",
+        epochs = _progress(lambda: train_ensemble(model, x, y, src, seed=c["seed"], checkpoint=scratch / CHECKPOINT,
                                                   name=name), model.cfg.max_epochs, 0, f"{name} {call.label}", ctx.progress)
         for m in epochs:  # the bar's total is max_epochs; early stopping ends it sooner
             history.append(m)
@@ -249,7 +251,7 @@ def compute_combo(call, inputs, out, ctx, scratch) -> dict:
     cfg = ComboConfig.from_dict(c["combo"])
     ref = {"ref/data_return": float(discounted_returns(L.rewards, L.terminals, L.timeouts, cfg.sac.gamma).mean())}
     trainer = ComboTrainer(data, cfg, variant, env_id, seed=c["seed"], device=ctx.device,
-                           checkpoint=scratch / "checkpoint.pt", reference_metrics=ref,
+                           checkpoint=scratch / CHECKPOINT, reference_metrics=ref,
                            cds=CDSConfig.from_dict(c["cds"]) if "cds" in c else None)
     _train(trainer, cfg.epochs, call, ctx, scratch, "COMBO")
     _save_policy(trainer.agent.actor, cfg.sac.to_dict(), spec, out)
@@ -265,7 +267,7 @@ def compute_bc(call, inputs, out, ctx, scratch) -> dict:
     L = read_dataset(inputs["split"].file("L.h5"))
     cfg = BCConfig.from_dict(c["bc"])
     trainer = BCTrainer(_buffer(L, ctx.device), cfg, spec.action_low, spec.action_high, env_id, seed=c["seed"],
-                        device=ctx.device, checkpoint=scratch / "checkpoint.pt")
+                        device=ctx.device, checkpoint=scratch / CHECKPOINT)
     _train(trainer, cfg.epochs, call, ctx, scratch, "BC")
     _save_policy(trainer.actor, {"actor_hidden": list(cfg.actor_hidden)}, spec, out)
     (out / "history.json").write_text(json.dumps(trainer.history))
@@ -565,7 +567,7 @@ def call_state(call: StageCall, store: ArtifactStore, remote=None) -> CallState:
         return CallState("cached")
     if remote is not None and remote.has(call.stage, call.key):
         return CallState("in the mirror")
-    ckpt = store.root / "scratch" / call.stage / call.key / "checkpoint.pt"  # (scratch_dir would create it)
+    ckpt = store.scratch_path(call.stage, call.key) / CHECKPOINT
     if not ckpt.exists():
         return CallState("to compute")
     try:

@@ -72,14 +72,18 @@ class ArtifactStore:
     def entry_dir(self, stage: str, key: str) -> Path:
         return self.root / "artifacts" / stage / key
 
+    def scratch_path(self, stage: str, key: str) -> Path:
+        """Where `scratch_dir` is, without creating it (for readers that must write nothing)."""
+        return self.root / "scratch" / stage / key
+
     def scratch_dir(self, stage: str, key: str) -> Path:
         """A per-key directory for checkpoints of an unfinished stage (survives kills; not an artifact)."""
-        d = self.root / "scratch" / stage / key
+        d = self.scratch_path(stage, key)
         d.mkdir(parents=True, exist_ok=True)
         return d
 
     def clear_scratch(self, stage: str, key: str) -> None:
-        shutil.rmtree(self.root / "scratch" / stage / key, ignore_errors=True)
+        shutil.rmtree(self.scratch_path(stage, key), ignore_errors=True)
 
     def discard(self, stage: str, key: str) -> None:
         """Remove an entry (e.g. `--force`): renamed away first, so readers never see it half-deleted."""
