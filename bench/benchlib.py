@@ -32,9 +32,9 @@ def synthetic_arrays(n: int, seed: int = 0, obs_dim: int = OBS_DIM, act_dim: int
 def cpu_info() -> dict:
     """The CPU's model name (/proc/cpuinfo) and whether it has AMX tiles (torch's probe), as the
     project's manifests record them (combou_core/precision.py)."""
-    from combou_core.precision import amx_supported, cpu_model
+    from combou_core.precision import amx_supported, bf16_kernels, cpu_model
 
-    return {"model": cpu_model(), "amx": amx_supported()}
+    return {"model": cpu_model(), "amx": amx_supported(), "bf16_kernels": bf16_kernels()}
 
 
 def load_note() -> str:

@@ -273,7 +273,7 @@ def main() -> None:
     from benchlib import cpu_info
 
     cpu = cpu_info()
-    args.precisions = args.precisions or (["highest", "bf16"] if cpu["amx"] else ["highest"])
+    args.precisions = args.precisions or (["highest", "bf16"] if cpu["bf16_kernels"] else ["highest"])
 
     if args.worker or args.ab:
         args.threads = args.threads[0]

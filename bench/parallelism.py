@@ -42,7 +42,7 @@ def main() -> None:
     from flows.parallelism import choose_parallelism, usable_cores
 
     cpu = cpu_info()
-    precisions = ["highest", "bf16"] if cpu["amx"] else ["highest"]
+    precisions = ["highest", "bf16"] if cpu["bf16_kernels"] else ["highest"]
     out = {"cpu": cpu, "cores": usable_cores(), "torch": torch.__version__, "load_start": load_note(),
            "busy_procs_start": busy_others(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
            "configs": {}}

@@ -3,6 +3,7 @@
 Conservative term, per critic (OfflineRL-Kit's form, with its reshape bug fixed):
     cql_weight · ( T·logsumexp_{3R values}(Q(s, a_k)/T − log-density correction) over push-down states
                    − mean Q(s, a) over push-up pairs )
+(`ComboConfig.conservative_form = "triplets"` keeps the bug: the logsumexp over each repeat's 3 values.)
 with, per push-down state s (next state s'), R uniform actions (− log uniform density), R actions from
 π(·|s) (− log π) and R actions from π(·|s') evaluated at Q(s, ·) (− log π). All 3R samples of all
 critics go through the critic ensemble in one forward pass, together with the TD batch; the sampled
@@ -104,7 +105,8 @@ class ComboTrainer(EpochLoop):
             self.model_buffer = TransitionBuffer(r.start_states * r.horizon * r.retain, L.obs_dim, L.act_dim, self.device)
             starts = [data.labeled if s == "L" else data.unlabeled for s in variant.rollout_starts]
             self.start_obs = torch.cat([b.obs[: b.size] for b in starts])  # type: ignore[union-attr]
-        self.sched = (torch.optim.lr_scheduler.CosineAnnealingLR(self.agent.actor_opt, cfg.epochs)
+        # Over the schedule's horizon, not the run's epochs: a shorter run is a prefix of the longer one.
+        self.sched = (torch.optim.lr_scheduler.CosineAnnealingLR(self.agent.actor_opt, cfg.horizon)
                       if cfg.actor_lr_cosine else None)
         self.low = torch.tensor(data.action_low, device=self.device)
         self.high = torch.tensor(data.action_high, device=self.device)
@@ -158,10 +160,15 @@ class ComboTrainer(EpochLoop):
 
         def loss(q: torch.Tensor, q_all: torch.Tensor):
             E = q_all.shape[0]  # q_all: (E, 3·n·R)
-            values = (q_all - correction).view(E, 3, n, R).permute(0, 2, 1, 3).reshape(E, n, 3 * R)
-            assert values.shape == (E, n, 3 * R), values.shape  # the logsumexp runs over 3R values per state
             t = cfg.temperature
-            push_down = batch_mean(t * torch.logsumexp(values / t, dim=-1), down_w)  # (E,)
+            by_kind = (q_all - correction).view(E, 3, n, R)  # [uniform | π(s) | π(s')] × state × repeat
+            if cfg.conservative_form == "full":  # the logsumexp runs over a state's 3R values
+                values = by_kind.permute(0, 2, 1, 3).reshape(E, n, 3 * R)
+                per_state = t * torch.logsumexp(values / t, dim=-1)
+            else:  # "triplets": over the 3 kinds of each repeat index, then the mean over the R repeats
+                per_state = (t * torch.logsumexp(by_kind / t, dim=1)).mean(-1)
+            assert per_state.shape == (E, n), per_state.shape
+            push_down = batch_mean(per_state, down_w)  # (E,)
             push_up = batch_mean(torch.cat([q[:, slices[s]] for s in v.push_up], dim=1), up_w)  # (E,)
             total = cfg.cql_weight * (push_down - push_up).sum()
             return total, {"loss/conservative": total.detach(), "q/ood": q_all.detach().mean(),

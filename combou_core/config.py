@@ -55,11 +55,19 @@ def _fraction(obj: Any, *names: str, open_low: bool = False) -> None:
 class ConfigBase:
     """Dict round-trip for nested frozen dataclasses."""
 
-    def to_dict(self) -> dict[str, Any]:
+    OMITTED_AT_DEFAULT: tuple[str, ...] = ()
+    """Fields added after artifacts were keyed: `to_dict` leaves them out while they hold their default,
+    so every key computed before they existed stays the same (a missing field reads back as its default)."""
+
+    def to_dict(self, complete: bool = False) -> dict[str, Any]:
+        """The config as plain data; `complete` keeps the OMITTED_AT_DEFAULT fields too (the table of
+        every known key that config files and `--set` are checked against)."""
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):  # type: ignore[arg-type]
             v = getattr(self, f.name)
-            out[f.name] = v.to_dict() if isinstance(v, ConfigBase) else (list(v) if isinstance(v, tuple) else v)
+            if not complete and f.name in self.OMITTED_AT_DEFAULT and v == f.default:
+                continue
+            out[f.name] = v.to_dict(complete) if isinstance(v, ConfigBase) else (list(v) if isinstance(v, tuple) else v)
         return out
 
     @classmethod
@@ -198,8 +206,13 @@ class RolloutConfig(ConfigBase):
                  f"must be one of {list(REWARD_ESTIMATES)}, got {self.reward!r}")
 
 
+CONSERVATIVE_FORMS = ("full", "triplets")  # ComboConfig.conservative_form
+
+
 @dataclass(frozen=True)
 class ComboConfig(ConfigBase):
+    OMITTED_AT_DEFAULT = ("conservative_form", "schedule_epochs")
+
     sac: SACConfig = field(default_factory=lambda: SACConfig(
         actor_hidden=(256, 256, 256), critic_hidden=(256, 256, 256), actor_lr=1e-4, critic_lr=3e-4,
         alpha_lr=1e-4, deterministic_backup=True))
@@ -218,8 +231,18 @@ class ComboConfig(ConfigBase):
     paper's formula. The push-up pairs are the variant's `push_up` sources either way."""
     num_repeat: int = 10
     """Actions of each kind (uniform, π(s), π(s')) per push-down state: the logsumexp runs over 3×this."""
+    conservative_form: str = "full"
+    """How the push-down logsumexp groups the sampled values. "full": over all 3×`num_repeat` values of a
+    state (the formula in the papers). "triplets": over the 3 values (uniform, π(s), π(s′)) of each repeat
+    index r, averaged over r and the states: what OfflineRL-Kit, the code behind the paper's numbers,
+    computes, because the reshape that should group a state's values is never assigned. A softer push-down."""
     epochs: int = 1000
     """Training epochs."""
+    schedule_epochs: Optional[int] = None
+    """The horizon of everything scheduled over the run (the actor's cosine), in epochs; None: `epochs`.
+    A run with `epochs` < `schedule_epochs` is the first part of the longer run: `epochs=100,
+    schedule_epochs=1000` is the first tenth of the paper's run, and the same settings with a larger
+    `epochs` continue it (`pipeline/stages.py`: a run extends the longest finished prefix)."""
     steps_per_epoch: int = 1000
     """Gradient steps per epoch."""
     eval_episodes: int = 10
@@ -227,7 +250,7 @@ class ComboConfig(ConfigBase):
     eval_every: int = 1
     """Evaluate every this many epochs (and always after the last)."""
     actor_lr_cosine: bool = True
-    """Cosine-anneal the actor learning rate over training."""
+    """Cosine-anneal the actor learning rate over `schedule_epochs` (to zero at its end)."""
     checkpoint_every: int = 10
     """Epochs between checkpoints (when a checkpoint path is given)."""
     max_abs_q: float = 1e6
@@ -246,6 +269,18 @@ class ComboConfig(ConfigBase):
                  f"must be one of {list(PUSH_DOWN_STATES)}, got {self.push_down_states!r}")
         _require(isinstance(self.cuda_graphs, bool), "ComboConfig.cuda_graphs",
                  f"must be true or false, got {self.cuda_graphs!r}")
+        _require(self.conservative_form in CONSERVATIVE_FORMS, "ComboConfig.conservative_form",
+                 f"must be one of {list(CONSERVATIVE_FORMS)}, got {self.conservative_form!r}")
+        if self.schedule_epochs is not None:
+            _positive(self, "schedule_epochs")
+            _require(isinstance(self.schedule_epochs, int) and self.schedule_epochs >= self.epochs,
+                     "ComboConfig.schedule_epochs", f"must be an integer >= epochs ({self.epochs}): a run cannot "
+                     f"train past its schedule's end, got {self.schedule_epochs!r}")
+
+    @property
+    def horizon(self) -> int:
+        """The epochs the schedule spans: `schedule_epochs`, or `epochs` when it is not set."""
+        return self.schedule_epochs if self.schedule_epochs is not None else self.epochs
 
 
 CDS_RULES = ("percentile", "top_fraction")  # CDSConfig.rule

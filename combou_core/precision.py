@@ -1,22 +1,27 @@
-"""The float32 matmul precision of training: exact fp32 products, or bf16 products on AMX.
+"""The float32 matmul precision of training: exact fp32 products, or bf16 products where the CPU has
+bf16 GEMM kernels.
 
 Settings (`run.matmul_precision`, `combou expert train --matmul-precision`):
     highest  every GEMM in fp32 (torch's default).
     bf16     every float32 GEMM on the CPU (nn.Linear's addmm, mm, bmm, baddbmm, their `out=` and
              in-place forms: the hand-written critic's too) rounds its inputs to bf16 and accumulates in
-             fp32 on oneDNN's AMX tiles; only where the CPU has AMX (the case measured here; a CPU
-             without AMX stays fp32, AVX512-BF16 ones included). Tensors, parameters, Adam's state,
-             the Polyak update, log-densities, logsumexp and losses stay float32: only the products'
-             inputs are rounded.
-    auto     bf16 for the parts whose learning parity with fp32 was measured (BF16_PARITY), on a CPU
-             with AMX; fp32 everywhere else.
+             fp32 in oneDNN's bf16 kernels: AMX tiles (Intel Sapphire Rapids and later) or AVX512_BF16
+             (AMD Zen 4/5, Intel Cooper Lake). A CPU with neither stays fp32. Tensors, parameters,
+             Adam's state, the Polyak update, log-densities, logsumexp and losses stay float32: only the
+             products' inputs are rounded.
+    auto     bf16 for the parts whose learning parity with fp32 was measured (BF16_PARITY) on a CPU with
+             bf16 kernels; fp32 everywhere else.
+
+Keys: `auto` is one experiment whatever the CPU (the precision is in no key, the manifest records what
+each stage ran with); an explicit `highest` or `bf16` is a comparison someone asked for, so it is in the
+key of every training stage and can be rerun beside the other (`key_entry`).
 
 The switch is `torch.backends.mkldnn.matmul.fp32_precision` (torch >= 2.9), the oneDNN-only one:
-it does not touch CUDA's TF32 flags, as `torch.set_float32_matmul_precision("medium")` would (which
-sets the same oneDNN flag and CUDA's). Measured on an Intel Xeon (Sapphire Rapids, AMX), torch
-2.13.0, 1 thread: every GEMM form of the step takes bf16 (relative error of a 1024x256x256 product
-2.4e-3 against 2.9e-7 in fp32) and runs 2.9-5.6x faster (bench/matmul_precision.py; bench/RESULTS.md,
-set S6).
+it does not touch CUDA's TF32 flags, as `torch.set_float32_matmul_precision("medium")` would. Measured
+with torch 2.13.0, 1 thread: on an Intel Xeon (Sapphire Rapids, AMX) every GEMM form of the step takes
+bf16 (relative error of a 1024x256x256 product 2.4e-3 against 2.9e-7 in fp32) at 2.9-5.6x the fp32
+rate; on an AMD EPYC of family 26 (Zen 5, AVX512_BF16, no AMX) at 2.2x (bench/matmul_precision.py,
+docs/performance.md).
 """
 
 from __future__ import annotations
@@ -32,17 +37,13 @@ MATMUL_PRECISIONS = ("highest", "bf16", "auto")
 RESOLVED = ("highest", "bf16")
 
 # The parts (trainers) whose learning with bf16 products matched fp32's, and the evidence. `auto` gives
-# bf16 to these only, and their artifact keys leave the precision out (the same experiment, faster).
-# A part not here runs fp32 under `auto`; under an explicit `bf16` it runs bf16 and its artifacts get
-# the precision in their key (pipeline/stages.py). Not here:
-#   train_combo  the cpu-profile parity runs (hopper b1, 3 seeds: final 2.40±0.64 bf16, 2.53±0.68 fp32)
-#                never learned in either precision, so they cannot show parity; the study-profile runs
-#                are the test (results/README.md, "bf16 parity").
-#   online SAC   (expert training) no parity run.
+# bf16 to these only. Not here: online SAC (expert training), with no parity run.
 BF16_PARITY: dict[str, str] = {
     "train_dynamics": "cpu profile, hopper, seeds 0-2: elite holdout MSE 0.0427±0.0024 (bf16) against "
-                      "0.0424±0.0020 (fp32), per seed within 2% (bench/RESULTS.md, 'Learning parity')",
+                      "0.0424±0.0020 (fp32), per seed within 2% (docs/performance.md, 'Learning parity')",
     "train_reward": "same runs: elite holdout MSE 2.25e-4±0.41e-4 against 2.37e-4±0.41e-4",
+    "train_combo": "study profile, hopper b1, seeds 0-2: final 52.8±19.9 (bf16) against 52.0±16.9 (fp32), "
+                   "q/data within 1.2% per seed (results/bf16-parity); walker2d b1 and v1: results/README.md",
 }
 
 _TORCH_VALUE = {"highest": "ieee", "bf16": "bf16"}  # our names -> torch's fp32_precision values
@@ -90,22 +91,29 @@ def amx_supported() -> bool:
     return bool(probe()) if probe is not None else False
 
 
+def bf16_kernels() -> bool:
+    """Whether oneDNN has bf16 GEMM kernels on this CPU: AMX, or AVX512_BF16 (torch's own probes of the
+    CPU's feature bits, as oneDNN dispatches on them)."""
+    probe = getattr(torch.cpu, "_is_avx512_bf16_supported", None)
+    return amx_supported() or (bool(probe()) if probe is not None else False)
+
+
 def resolve(setting: str, part: str, device: str | torch.device = "cpu") -> str:
     """`highest` or `bf16`: what `setting` means for `part` ("train_combo", "train_dynamics", ...) on
     `device` on this machine."""
     check_setting(setting)
-    if setting == "highest" or torch.device(device).type != "cpu" or not amx_supported():
+    if setting == "highest" or torch.device(device).type != "cpu" or not bf16_kernels():
         return "highest"
     if setting == "auto":
         return "bf16" if part in BF16_PARITY else "highest"
     return "bf16"
 
 
-def key_entry(setting: str, part: str, device: str | torch.device = "cpu") -> dict[str, str]:
-    """What an artifact key of `part` must hold about the precision: nothing where its products are
-    fp32 or where bf16's parity is shown (the same experiment, faster), else the precision."""
-    resolved = resolve(setting, part, device)
-    return {"matmul_precision": resolved} if resolved == "bf16" and part not in BF16_PARITY else {}
+def key_entry(setting: str) -> dict[str, str]:
+    """What an artifact key of a training stage holds about the precision: nothing under `auto` (one
+    experiment on every CPU, the manifest says what ran), the setting itself when it was asked for."""
+    check_setting(setting)
+    return {} if setting == "auto" else {"matmul_precision": setting}
 
 
 def current() -> str:

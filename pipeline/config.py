@@ -55,9 +55,14 @@ class RunSettings(ConfigBase):
     1000 epochs, evaluated every epoch)."""
     final_eval_episodes: int = 10
     """Episodes of the evaluation stage after training."""
+    milestones: tuple[int, ...] = ()
+    """Epochs at which the report reads each run (its final and best up to that epoch), beside the end:
+    the budget profile's 100, 300, 1000. Not in any key."""
 
     def __post_init__(self):
         _positive(self, "final_window", "final_eval_episodes")
+        _require(all(isinstance(m, int) and not isinstance(m, bool) and m > 0 for m in self.milestones),
+                 "RunSettings.milestones", f"must be a list of positive epochs, got {list(self.milestones)!r}")
         if self.threads is not None:
             _positive(self, "threads")
         _require(self.matmul_precision in MATMUL_PRECISIONS, "RunSettings.matmul_precision",
@@ -143,13 +148,13 @@ class PipelineConfig(ConfigBase):
         over = self.env_overrides.get(env)
         if not over:
             return self
-        d = self.to_dict()
+        d = self.to_dict(complete=True)
         for k, v in over.items():
             set_path(d, k, v)
         return _build(d)
 
-    def to_dict(self) -> dict[str, Any]:
-        d = super().to_dict()
+    def to_dict(self, complete: bool = False) -> dict[str, Any]:
+        d = super().to_dict(complete)
         d["env_overrides"] = {k: dict(v) for k, v in self.env_overrides.items()}
         return d
 
@@ -228,7 +233,7 @@ def load_config(profile: str = "smoke", files: tuple[str, ...] = (), overrides: 
     ppath = PROFILES_DIR / f"{profile}.toml"
     if not ppath.exists():
         raise ConfigError(f"unknown profile {profile!r}: choose from {', '.join(available_profiles())}")
-    d = PipelineConfig().to_dict()
+    d = PipelineConfig().to_dict(complete=True)
     d = _merge(d, _read_file(ppath))
     d["profile"] = profile
     for f in files:

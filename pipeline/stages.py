@@ -17,9 +17,8 @@ stage name and version, the config and the input keys, so a plan's keys are know
 and a grid can share every artifact that several runs need (the L∪U dynamics model serves b2, v1, v2
 and v3 of one seed). `run_stage` computes a call under a cross-process file lock, or finds it cached.
 Device and thread settings are not in the keys: they change speed, not the experiment. Nor is the
-matmul precision of a training stage whose bf16 learning parity is shown (`combou_core/precision.py`);
-a stage run in bf16 without it gets `matmul_precision` in its config, and so another key. Every
-manifest records the precision its stage ran with.
+matmul precision under `auto`; an explicit `highest` or `bf16` is in the training stages' keys
+(`combou_core/precision.py`). Every manifest records the precision its stage ran with.
 """
 
 from __future__ import annotations
@@ -474,8 +473,8 @@ def plan_run(cfg: PipelineConfig, env: str, variant: VariantSpec, seed: int, sto
     env_id = resolve_env_id(env)
     name = short_name(env_id)
     cfg = cfg.for_env(name)
-    # {} unless a stage runs in bf16 without shown parity (then the precision is part of its key).
-    prec = {s: precision.key_entry(cfg.run.matmul_precision, s, cfg.run.device) for s in TRAINING_STAGES}
+    # {} under `auto`; an explicit precision is part of every training stage's key.
+    prec = {s: precision.key_entry(cfg.run.matmul_precision) for s in TRAINING_STAGES}
     d = cfg.data
     label = f"{name}/{variant.name}/s{seed}"
     lab = dataset_call(d.labeled_source, env_id, d.n_labeled, d.seed, store, "labeled")
@@ -627,8 +626,8 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
         # the worker (thread, process, Dask or Ray), only on the stage's config and inputs.
         torch.manual_seed(int(key[:15], 16))
         scratch = store.scratch_dir(call.stage, key)
-        # A key that holds the precision (bf16 without shown parity) fixes it; else the setting decides.
-        prec = call.config.get("matmul_precision") or stage_precision(call.stage, ctx.matmul_precision, ctx.device)
+        # A key that holds an explicit precision fixes the setting; the CPU decides what it resolves to.
+        prec = stage_precision(call.stage, call.config.get("matmul_precision") or ctx.matmul_precision, ctx.device)
         manifest = {"version": STAGES[call.stage].version, "config": call.config, "name": call.label,
                     "inputs": {n: c.key for n, c in call.inputs}, "versions": _versions(),
                     "matmul_precision": prec}

@@ -83,6 +83,66 @@ def test_conservative_loss_matches_the_formula_state_by_state(pendulum_combo_dat
     assert float(metrics["loss/conservative"]) == pytest.approx(expected, rel=1e-5)
 
 
+class ActionCritic(nn.Module):
+    """Q_e(s, a) = (e + 1)·(s[0] + a[0]): the sampled actions matter, so each repeat's values differ."""
+
+    ensemble = 2
+
+    def forward(self, obs, act):
+        return torch.stack([(obs[:, 0] + act[:, 0]) * (e + 1) for e in range(self.ensemble)])
+
+
+class RepeatActor(StateActor):
+    """Repeat r of a state draws action 0.3·r with log π = s[1] + 0.1·r."""
+
+    def sample(self, mean, log_std, repeat=1):
+        r = torch.arange(repeat, dtype=torch.float32).repeat(mean.shape[0])
+        return (0.3 * r)[:, None], log_std[:, 0].repeat_interleave(repeat) + 0.1 * r
+
+
+@pytest.mark.parametrize("temperature", [1.0, 0.5])
+def test_triplets_form_is_offlinerl_kits_logsumexp_over_each_repeats_three_values(pendulum_combo_data, temperature):
+    """conservative_form = "triplets": per push-down state s and repeat r, T·logsumexp over (uniform_r −
+    log u, π(s)_r − log π, π(s')_r − log π), averaged over r and the states (OfflineRL-Kit's cat along
+    dim 1 of three (B·R, 1) columns); "full" on the same samples is the logsumexp over all 3R."""
+    R, w, n = 3, 2.5, 6
+    gen = torch.Generator().manual_seed(0)
+    obs, next_obs = torch.randn(n, 4, generator=gen), torch.randn(n, 4, generator=gen)
+    batch = Batch(obs, torch.zeros(n, 1), torch.zeros(n), next_obs, torch.zeros(n))
+    slices = {"L": slice(0, 2), "model": slice(2, 6)}
+    q = torch.arange(12, dtype=torch.float32).view(2, 6)
+    out = {}
+    for form in ("triplets", "full"):
+        tr = trainer_for(pendulum_combo_data, num_repeat=R, cql_weight=w, temperature=temperature,
+                         conservative_form=form)
+        tr.agent.critic, tr.agent.actor = ActionCritic(), RepeatActor()
+        torch.manual_seed(3)  # the same uniform draws for both forms
+        term = tr.conservative_term(batch, slices)
+        loss, _ = term.loss(q, tr.agent.critic(term.obs, term.act))
+        uniform = term.act[: n * R, 0].view(n, R)  # row i·R + r: state i, repeat r
+        out[form] = (float(loss), uniform)
+    log_u, T = -math.log(6.0), temperature
+    lse = lambda vals: T * math.log(sum(math.exp(v / T) for v in vals))  # noqa: E731
+    uniform = out["triplets"][1]
+    assert torch.equal(uniform, out["full"][1])
+    expected = {"triplets": 0.0, "full": 0.0}
+    for e in range(2):
+        trip, full = [], []
+        for i in range(n):  # push_down_states = "batch": every row
+            s0 = float(obs[i, 0])
+            vals = [[(e + 1) * (s0 + float(uniform[i, r])) - log_u,
+                     (e + 1) * (s0 + 0.3 * r) - (float(obs[i, 1]) + 0.1 * r),
+                     (e + 1) * (s0 + 0.3 * r) - (float(next_obs[i, 1]) + 0.1 * r)] for r in range(R)]
+            trip.append(sum(lse(v) for v in vals) / R)
+            full.append(lse([x for v in vals for x in v]))
+        push_up = float(q[e, 0:2].mean())
+        expected["triplets"] += w * (sum(trip) / n - push_up)
+        expected["full"] += w * (sum(full) / n - push_up)
+    assert out["triplets"][0] == pytest.approx(expected["triplets"], rel=1e-5)
+    assert out["full"][0] == pytest.approx(expected["full"], rel=1e-5)
+    assert out["triplets"][0] < out["full"][0] - 1.0  # the softer push-down: log 3 against log 3R per state
+
+
 def test_logsumexp_runs_over_3_num_repeat_values(pendulum_combo_data, monkeypatch):
     for R in (1, 3, 7):
         tr = trainer_for(pendulum_combo_data, num_repeat=R)
@@ -204,3 +264,15 @@ def test_absurd_learning_rate_raises_divergence_error(pendulum_combo_data):
         for _ in tr.run():
             pass
     assert "combo" in str(e.value) and "epoch" in str(e.value)
+
+
+def test_the_actor_cosine_spans_schedule_epochs_not_the_runs_epochs(pendulum_combo_data):
+    """A 2-epoch run with schedule_epochs = 8 ends with the actor's rate where an 8-epoch schedule is
+    after 2 epochs (cos(π/4) of the way), not at zero as a 2-epoch schedule would leave it."""
+    tr = trainer_for(pendulum_combo_data, epochs=2, schedule_epochs=8, eval_episodes=0)
+    lr0 = tr.agent.actor_opt.param_groups[0]["lr"]
+    list(tr.run())
+    assert tr.agent.actor_opt.param_groups[0]["lr"] == pytest.approx(lr0 * (1 + math.cos(math.pi * 2 / 8)) / 2)
+    short = trainer_for(pendulum_combo_data, epochs=2, eval_episodes=0)
+    list(short.run())
+    assert short.agent.actor_opt.param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-12)

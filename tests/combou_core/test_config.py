@@ -108,3 +108,26 @@ def test_every_field_has_a_docstring():
                       and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)}
         missing = {f.name for f in dataclasses.fields(cls)} - documented
         assert not missing, f"{cls.__name__}: fields without a docstring: {sorted(missing)}"
+
+
+def test_schedule_epochs_below_epochs_is_refused_naming_both():
+    from combou_core.config import ComboConfig, ConfigError
+
+    with pytest.raises(ConfigError, match=r"ComboConfig.schedule_epochs: must be an integer >= epochs \(100\).*got 50"):
+        ComboConfig(epochs=100, schedule_epochs=50)
+    assert ComboConfig(epochs=100, schedule_epochs=1000).horizon == 1000
+    assert ComboConfig(epochs=100).horizon == 100
+
+
+def test_fields_added_later_stay_out_of_the_dict_at_their_default():
+    """Keys hash `to_dict`: schedule_epochs and conservative_form at their defaults leave it (and every
+    key made before they existed) as it was, and set they enter it and round-trip."""
+    from combou_core.config import ComboConfig
+
+    plain = ComboConfig(epochs=100).to_dict()
+    assert "schedule_epochs" not in plain and "conservative_form" not in plain
+    assert ComboConfig.from_dict(plain) == ComboConfig(epochs=100)
+    set_ = ComboConfig(epochs=100, schedule_epochs=1000, conservative_form="triplets")
+    d = set_.to_dict()
+    assert d["schedule_epochs"] == 1000 and d["conservative_form"] == "triplets"
+    assert ComboConfig.from_dict(d) == set_

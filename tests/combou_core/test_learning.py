@@ -39,7 +39,7 @@ def _models_in(prec: str, L) -> tuple:
 
 
 @pytest.mark.parametrize("prec", ["highest", pytest.param("bf16", marks=pytest.mark.skipif(
-    not precision.amx_supported(), reason="no AMX: bf16 resolves to fp32 on this CPU"))])
+    not precision.bf16_kernels(), reason="no bf16 kernels: bf16 resolves to fp32 on this CPU"))])
 def test_combo_b1_reaches_90_percent_of_expert_on_inverted_pendulum(prec, pendulum_data, pendulum_combo_data):
     if prec == "bf16":
         dyn, rew = _models_in("bf16", pendulum_data["buffer"])

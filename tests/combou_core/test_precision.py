@@ -11,8 +11,10 @@ from combou_core import precision
 from combou_core.errors import CombouError
 from combou_core.nets import CriticEnsemble
 
+# The rounding is AMX's: with AVX512_BF16 alone (AMD EPYC family 26, torch 2.13.0) the setting routes
+# float32 GEMMs to oneDNN's kernels, which keep fp32 products (relative error ~3e-7) at ~2.2x MKL's rate.
 AMX = precision.amx_supported()
-needs_amx = pytest.mark.skipif(not AMX, reason="this CPU has no AMX: bf16 resolves to fp32 here")
+needs_amx = pytest.mark.skipif(not AMX, reason="this CPU has no AMX: its products are not rounded to bf16")
 
 
 def _products(seed: int = 0) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
@@ -89,8 +91,8 @@ def test_nested_contexts_restore_in_order():
     assert precision.current() == "highest"
 
 
-def test_without_amx_every_setting_resolves_to_fp32_and_products_are_exact(monkeypatch):
-    monkeypatch.setattr(precision, "amx_supported", lambda: False)
+def test_without_bf16_kernels_every_setting_resolves_to_fp32_and_products_are_exact(monkeypatch):
+    monkeypatch.setattr(precision, "bf16_kernels", lambda: False)
     monkeypatch.setattr(precision, "BF16_PARITY", {"train_combo": "measured"})
     for setting in precision.MATMUL_PRECISIONS:
         assert precision.resolve(setting, "train_combo") == "highest"
@@ -102,7 +104,7 @@ def test_without_amx_every_setting_resolves_to_fp32_and_products_are_exact(monke
 
 
 def test_auto_gives_bf16_only_to_parts_with_shown_parity(monkeypatch):
-    monkeypatch.setattr(precision, "amx_supported", lambda: True)
+    monkeypatch.setattr(precision, "bf16_kernels", lambda: True)
     monkeypatch.setattr(precision, "BF16_PARITY", {"train_combo": "measured"})
     assert precision.resolve("auto", "train_combo") == "bf16"
     assert precision.resolve("auto", "online_sac") == "highest"
@@ -111,13 +113,19 @@ def test_auto_gives_bf16_only_to_parts_with_shown_parity(monkeypatch):
     assert precision.resolve("auto", "train_combo", "cuda") == "highest"  # a oneDNN (CPU) setting
 
 
-def test_the_precision_enters_a_key_only_without_shown_parity(monkeypatch):
-    monkeypatch.setattr(precision, "amx_supported", lambda: True)
-    monkeypatch.setattr(precision, "BF16_PARITY", {"train_combo": "measured"})
-    assert precision.key_entry("bf16", "train_combo") == {}
-    assert precision.key_entry("bf16", "train_reward") == {"matmul_precision": "bf16"}
-    assert precision.key_entry("auto", "train_reward") == {}  # auto keeps it in fp32
-    assert precision.key_entry("highest", "train_reward") == {}
+def test_auto_is_in_no_key_and_an_explicit_precision_is_in_every_training_key():
+    assert precision.key_entry("auto") == {}
+    assert precision.key_entry("bf16") == {"matmul_precision": "bf16"}
+    assert precision.key_entry("highest") == {"matmul_precision": "highest"}
+
+
+def test_bf16_kernels_are_amx_or_avx512_bf16(monkeypatch):
+    """oneDNN's bf16 GEMMs run on AMX tiles or on AVX512_BF16: either makes `auto` give bf16."""
+    for amx, avx in ((False, False), (True, False), (False, True)):
+        monkeypatch.setattr(precision, "amx_supported", lambda amx=amx: amx)
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda avx=avx: avx)
+        assert precision.bf16_kernels() == (amx or avx)
+        assert precision.resolve("auto", "train_combo") == ("bf16" if amx or avx else "highest")
 
 
 @pytest.mark.parametrize("bad", ["fp16", "medium", "", None, 1])

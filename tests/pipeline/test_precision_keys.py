@@ -31,26 +31,21 @@ def _keys(tmp_path, setting: str, profile: str = "study", overrides: tuple[str, 
             for stage, c in plan_run(cfg, e, VARIANTS[v], s, store).items()}
 
 
-@pytest.mark.parametrize("amx", [False, True])
-@pytest.mark.parametrize("setting", ["highest", "auto"])
-def test_fp32_and_auto_keep_the_keys_of_existing_artifacts(setting, amx, tmp_path, monkeypatch):
-    monkeypatch.setattr(precision, "amx_supported", lambda: amx)
-    keys = _keys(tmp_path, setting, overrides=STUDY_THEN)
+@pytest.mark.parametrize("kernels", [False, True])
+def test_auto_keeps_the_keys_of_existing_artifacts_on_every_cpu(kernels, tmp_path, monkeypatch):
+    monkeypatch.setattr(precision, "bf16_kernels", lambda: kernels)
+    keys = _keys(tmp_path, "auto", overrides=STUDY_THEN)
     for k, key in STUDY_KEYS.items():
         assert keys[k] == key, k
 
 
-def test_bf16_without_shown_parity_gets_keys_of_its_own(tmp_path, monkeypatch):
-    monkeypatch.setattr(precision, "amx_supported", lambda: True)
-    monkeypatch.setattr(precision, "BF16_PARITY", {})
-    fp32, bf16 = _keys(tmp_path, "highest"), _keys(tmp_path, "bf16")
-    for k in fp32:
+@pytest.mark.parametrize("kernels", [False, True])
+def test_an_explicit_precision_gets_keys_of_its_own(kernels, tmp_path, monkeypatch):
+    """`highest` and `bf16` asked for are a comparison that can be rerun: each keeps its own training
+    keys (and what reads them), apart from each other and from `auto`'s; the data's keys are shared."""
+    monkeypatch.setattr(precision, "bf16_kernels", lambda: kernels)
+    auto, fp32, bf16 = _keys(tmp_path, "auto"), _keys(tmp_path, "highest"), _keys(tmp_path, "bf16")
+    for k in auto:
         stage = k[3]
         moved = stage in TRAINING_STAGES or stage in ("label_unlabeled", "evaluate")  # and what reads them
-        assert (fp32[k] != bf16[k]) == moved, k
-
-
-def test_bf16_with_shown_parity_shares_the_fp32_artifacts(tmp_path, monkeypatch):
-    monkeypatch.setattr(precision, "amx_supported", lambda: True)
-    monkeypatch.setattr(precision, "BF16_PARITY", {s: "measured" for s in TRAINING_STAGES})
-    assert _keys(tmp_path, "bf16") == _keys(tmp_path, "highest")
+        assert (auto[k] != fp32[k]) == moved and (auto[k] != bf16[k]) == moved and (fp32[k] != bf16[k]) == moved, k

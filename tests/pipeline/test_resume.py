@@ -129,15 +129,14 @@ def test_manifests_record_the_matmul_precision(upstream, tmp_path):
     store, calls = _plan(home)
     for stage in ("dataset", "split", "train_dynamics", "train_reward"):
         assert store.get(stage, calls[stage].key).manifest["matmul_precision"] == "highest", stage
-    if not precision.amx_supported():
-        pytest.skip("no AMX: bf16 resolves to fp32 on this CPU")
-    # bf16 asked for a part without shown parity: its own key, computed in bf16, and recorded so.
+    if not precision.bf16_kernels():
+        pytest.skip("no bf16 kernels: bf16 resolves to fp32 on this CPU")
+    # bf16 asked for explicitly: its own key, computed in bf16, and recorded so.
     cfg = load_config("smoke", overrides=OVERRIDES + ("run.matmul_precision=bf16",))
     bf16 = plan_run(cfg, "hopper", VARIANTS["b1"], 0, store)["train_reward"]
-    if "train_reward" not in precision.BF16_PARITY:
-        assert bf16.key != calls["train_reward"].key and bf16.config["matmul_precision"] == "bf16"
+    assert bf16.key != calls["train_reward"].key and bf16.config["matmul_precision"] == "bf16"
     ctx = StageContext(store, progress=False, matmul_precision="bf16")
-    run_plan([bf16], ctx, force_keys=frozenset({bf16.key}))  # with parity shown it shares the fp32 key
+    run_plan([bf16], ctx, force_keys=frozenset({bf16.key}))
     art = store.get("train_reward", bf16.key)
     assert art.manifest["matmul_precision"] == "bf16"
     assert precision.current() == "highest"  # the stage's context has ended
