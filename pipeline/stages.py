@@ -53,6 +53,7 @@ from combou_core.variants import VariantSpec
 from .config import PipelineConfig
 from .dataset import DATA_FILE, DATASET_STAGE, Dataset, read_dataset, write_dataset
 from .expert import expert_paths
+from .extend import CHECKPOINT, start_from_prefix  # CHECKPOINT: the resume file; a run extends its prefix
 from .remote import mirror_from_env
 from .store import Artifact, ArtifactStore, artifact_key, file_digest
 
@@ -61,8 +62,6 @@ log = logging.getLogger("combou")
 STAGE_ORDER = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "train_bc",
                "evaluate", "render")
 FINAL_STAGES = ("evaluate", "render")  # the stages nothing reads: a run is done when they are
-CHECKPOINT = "checkpoint.pt"
-"""The file in a stage's scratch directory that an interrupted training stage resumes from."""
 POLICY_STAGES = ("train_combo", "train_bc")
 """The stages that train a run's policy (one per plan): the run's MLflow identity and live metrics."""
 
@@ -248,6 +247,7 @@ def compute_combo(call, inputs, out, ctx, scratch) -> dict:
                      reward_model=load("reward"), terminated=termination_fn(env_id), action_low=spec.action_low,
                      action_high=spec.action_high)
     cfg = ComboConfig.from_dict(c["combo"])
+    start_from_prefix(ctx.store, call.stage, c, {n: a.key for n, a in inputs.items()}, scratch, cfg.eval_every)
     ref = {"ref/data_return": float(discounted_returns(L.rewards, L.terminals, L.timeouts, cfg.sac.gamma).mean())}
     trainer = ComboTrainer(data, cfg, variant, env_id, seed=c["seed"], device=ctx.device,
                            checkpoint=scratch / CHECKPOINT, reference_metrics=ref,
@@ -265,6 +265,7 @@ def compute_bc(call, inputs, out, ctx, scratch) -> dict:
     spec = env_spec(env_id)
     L = read_dataset(inputs["split"].file("L.h5"))
     cfg = BCConfig.from_dict(c["bc"])
+    start_from_prefix(ctx.store, call.stage, c, {n: a.key for n, a in inputs.items()}, scratch, cfg.eval_every)
     trainer = BCTrainer(_buffer(L, ctx.device), cfg, spec.action_low, spec.action_high, env_id, seed=c["seed"],
                         device=ctx.device, checkpoint=scratch / CHECKPOINT)
     _train(trainer, cfg.epochs, call, ctx, scratch, "BC")
@@ -610,6 +611,7 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
         art = store.get(call.stage, key)
         if art is not None and force:
             store.discard(call.stage, key)
+            store.clear_scratch(call.stage, key)  # a finished run's final state, which would resume it
             art = None
         if art is None and remote and not force:
             art = remote.pull(call.stage, key)
@@ -635,7 +637,8 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
             metrics = STAGES[call.stage].compute(call, inputs, out, ctx, scratch)
             manifest["metrics"] = metrics
             manifest["seconds"] = time.time() - t0
-        store.clear_scratch(call.stage, key)
+        # A policy stage keeps its final state, for a longer run of its lineage to extend (extend.py).
+        store.clear_scratch(call.stage, key, keep=(CHECKPOINT,) if call.stage in POLICY_STAGES else ())
         art = store.get(call.stage, key)
         assert art is not None
         if remote:

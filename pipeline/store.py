@@ -82,8 +82,15 @@ class ArtifactStore:
         d.mkdir(parents=True, exist_ok=True)
         return d
 
-    def clear_scratch(self, stage: str, key: str) -> None:
-        shutil.rmtree(self.scratch_path(stage, key), ignore_errors=True)
+    def clear_scratch(self, stage: str, key: str, keep: tuple[str, ...] = ()) -> None:
+        """Remove the key's scratch directory, or everything in it but the files named in `keep`."""
+        d = self.scratch_path(stage, key)
+        if not keep:
+            shutil.rmtree(d, ignore_errors=True)
+            return
+        for p in d.iterdir() if d.is_dir() else ():
+            if p.name not in keep:
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
     def discard(self, stage: str, key: str) -> None:
         """Remove an entry (e.g. `--force`): renamed away first, so readers never see it half-deleted."""

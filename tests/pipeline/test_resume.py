@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from combou_core.checkpoint import DivergenceError
 from combou_core.variants import VARIANTS
@@ -94,7 +95,9 @@ def test_killed_stage_resumes_to_the_same_metrics(upstream, tmp_path):
     drop = ("time/epoch_s", "time/eval_s")
     strip = lambda hs: [{k: v for k, v in h.items() if k not in drop} for h in hs]  # noqa: E731
     assert strip(resumed) == strip(expected)
-    assert not ckpt.parent.exists()  # scratch is cleared once the artifact is stored
+    # Once the artifact is stored, scratch keeps only the final state (for a longer run to extend).
+    assert sorted(p.name for p in ckpt.parent.iterdir()) == ["checkpoint.pt"]
+    assert int(torch.load(ckpt, weights_only=True)["epoch"]) == 6
 
 
 def test_corrupt_entry_is_detected_and_recomputed(upstream, tmp_path):
