@@ -237,8 +237,21 @@ class ComboTrainer(EpochLoop):
         self.agent.load_optim_state(st["optim"])
         if self.sched:
             self.sched.load_state_dict(st["sched"])
+        self.buffer_refilled = False
         if self.model_buffer is not None:
-            self.model_buffer.load_state_dict(st["model_buffer"])
+            if st["model_buffer"]:
+                self.model_buffer.load_state_dict(st["model_buffer"])
+            else:  # left out of a portable export (pipeline/portable.py): refilled in _after_restore
+                self.buffer_refilled = True
+
+    def _after_restore(self) -> None:
+        # A checkpoint without its model buffer: `retain` rollout rounds of the restored policy refill
+        # it to the size it had. The buffer then holds the current policy's rollouts instead of those
+        # of the last `retain` rounds, and the refill's draws move the RNG stream on: the run goes on
+        # soundly, but not bit for bit as the uninterrupted run would.
+        if self.buffer_refilled:
+            for _ in range(self.cfg.rollout.retain):
+                self.do_rollout()
 
     def _guard(self, metrics: dict[str, float]) -> None:
         check_finite("combo", self.epoch, metrics)

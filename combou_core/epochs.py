@@ -50,6 +50,7 @@ class EpochLoop:
             self.history = json.loads(st["history"])
             set_rng_state(st["rng"])
             self.resumed_from = self.epoch
+            self._after_restore()
 
     # --- what a trainer supplies -------------------------------------------------------------------
     @property
@@ -65,6 +66,10 @@ class EpochLoop:
 
     def _restore(self, st: dict[str, Any]) -> None:
         raise NotImplementedError
+
+    def _after_restore(self) -> None:
+        """Runs once a checkpoint is restored, RNG state included (COMBO refills a model buffer that a
+        portable export left out)."""
 
     def _before_step(self) -> Optional[dict[str, float]]:
         """Runs before each gradient step; what it returns is reported with the epoch (the latest wins)."""

@@ -202,7 +202,7 @@ def cmd_ui(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from pipeline import datacli
+    from pipeline import datacli, portable
 
     from . import policycli
 
@@ -272,6 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     policycli.register(sub)
     datacli.register(sub)
+    portable.register(sub)
     return p
 
 

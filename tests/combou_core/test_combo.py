@@ -276,3 +276,19 @@ def test_the_actor_cosine_spans_schedule_epochs_not_the_runs_epochs(pendulum_com
     short = trainer_for(pendulum_combo_data, epochs=2, eval_episodes=0)
     list(short.run())
     assert short.agent.actor_opt.param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_a_checkpoint_without_its_model_buffer_is_refilled_to_its_size(pendulum_combo_data, tmp_path):
+    """A portable export leaves the model buffer out: the resumed trainer rolls out `retain` rounds of
+    its restored policy, so the buffer has the size the uninterrupted run's had."""
+    ckpt = tmp_path / "c.pt"
+    tr = ComboTrainer(pendulum_combo_data, tiny_combo_config(), VARIANTS["b1"], None, seed=0, checkpoint=ckpt)
+    list(tr.run())
+    full = tr.model_buffer.size
+    st = torch.load(ckpt, weights_only=True)
+    st["model_buffer"] = {}
+    torch.save(st, ckpt)
+    back = ComboTrainer(pendulum_combo_data, tiny_combo_config(epochs=3), VARIANTS["b1"], None, seed=0, checkpoint=ckpt)
+    assert back.buffer_refilled and back.epoch == 2 and back.model_buffer.size == full
+    for p, q in zip(back.agent.parameters(), tr.agent.parameters()):
+        assert torch.equal(p, q)

@@ -1,0 +1,248 @@
+"""Portable runs: `combou export` writes the small files that resuming a run needs to a folder (one
+that can be committed or copied to another machine), `combou import` puts them into a store.
+
+An export holds, for each run's plan:
+- every stored artifact of the plan up to `max_artifact_mb` (default 20 MB): the expert data set, the
+  split of L, the dynamics and reward models, U's labels, a finished run's policy and evaluation;
+- each policy stage's checkpoint (`scratch/<stage>/<key>/checkpoint.pt`: the latest epoch of an
+  unfinished run, the final state of a finished one) without the COMBO model buffer (42 MB at the
+  study and budget sizes, 210 MB at the paper's); a run resumed from it refills the buffer with
+  `rollout.retain` rounds of its restored policy (`combou_core/combo.py`, `_after_restore`);
+- the list of the artifacts left out (the 1M-transition random data set and the L∪U split), which the
+  next launch regenerates from their keys' settings, with the digests they had here.
+
+`export.json` lists every file with its size and sha256; an import checks all of them before it
+writes anything, then moves each artifact into place whole (as the store's own writer does) and
+writes a checkpoint only where the store has no later one of its own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Iterable, Optional
+
+from combou_core.checkpoint import atomic_save, safe_load
+from combou_core.errors import CombouError
+
+from .extend import CHECKPOINT
+from .store import MANIFEST, ArtifactStore, file_digest
+
+FORMAT = "combou-export/1"
+EXPORT_FILE = "export.json"
+POLICY_STAGES = ("train_combo", "train_bc")
+
+
+def _tree_size(files: dict) -> int:
+    return sum(int(f["size"]) for f in files.values())
+
+
+def export_runs(store: ArtifactStore, plans: Iterable[dict], out: Path, max_artifact_mb: float = 20.0) -> dict:
+    """Write the plans' portable state into `out` (created, or updated in place: an artifact already
+    there is kept, checkpoints are replaced by the store's). Returns the export's index."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    index = {"format": FORMAT, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "artifacts": [], "checkpoints": [],
+             "regenerate": []}
+    seen: set[tuple[str, str]] = set()
+    for calls in plans:
+        for stage in ("evaluate", "render"):
+            if stage not in calls:
+                continue
+            for call in calls[stage].walk():
+                if (call.stage, call.key) in seen:
+                    continue
+                seen.add((call.stage, call.key))
+                _export_call(store, call, out, index, max_artifact_mb)
+    (out / EXPORT_FILE).write_text(json.dumps(index, indent=1, sort_keys=True))
+    return index
+
+
+def _export_call(store: ArtifactStore, call, out: Path, index: dict, max_artifact_mb: float) -> None:
+    art = store.get(call.stage, call.key)
+    if art is not None:
+        files = art.manifest["files"]
+        entry = {"stage": call.stage, "key": call.key, "name": art.manifest.get("name", ""), "bytes": _tree_size(files)}
+        if entry["bytes"] <= max_artifact_mb * 2**20:
+            dest = out / "artifacts" / call.stage / call.key
+            if not (dest / MANIFEST).exists():
+                tmp = Path(tempfile.mkdtemp(dir=out, prefix=".export-"))
+                shutil.copytree(art.path, tmp / "a")
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(tmp / "a", dest)
+                shutil.rmtree(tmp, ignore_errors=True)
+            entry["files"] = {n: dict(f) for n, f in files.items()}
+            entry["files"][MANIFEST] = {"size": (dest / MANIFEST).stat().st_size, "sha256": file_digest(dest / MANIFEST)}
+            index["artifacts"].append(entry)
+        else:
+            entry["sha256"] = {n: f["sha256"] for n, f in files.items()}
+            index["regenerate"].append(entry)
+    if call.stage in POLICY_STAGES:
+        ckpt = store.scratch_path(call.stage, call.key) / CHECKPOINT
+        if ckpt.exists():
+            st = safe_load(ckpt)
+            if st.get("model_buffer"):
+                st["model_buffer"] = {}  # refilled on resume (module docstring)
+            dest = out / "scratch" / call.stage / call.key / CHECKPOINT
+            atomic_save(st, dest)
+            index["checkpoints"].append({"stage": call.stage, "key": call.key, "epoch": int(st["epoch"]),
+                                         "finished": art is not None, "size": dest.stat().st_size,
+                                         "sha256": file_digest(dest)})
+
+
+def read_export(folder: Path) -> dict:
+    """The export's index, after checking every file it lists (size, sha256) and each artifact's files
+    against its own manifest: a CombouError naming the first problem, before anything is written."""
+    folder = Path(folder)
+    idx_path = folder / EXPORT_FILE
+    if not folder.is_dir():
+        raise CombouError(f"combou import {folder}: not a folder")
+    if not idx_path.is_file():
+        raise CombouError(f"combou import {folder}: not an export (no {EXPORT_FILE}; `combou export` writes one)")
+    try:
+        index = json.loads(idx_path.read_text())
+    except json.JSONDecodeError as e:
+        raise CombouError(f"combou import {folder}: {EXPORT_FILE} is not JSON ({e.msg}, line {e.lineno})") from None
+    if not isinstance(index, dict) or index.get("format") != FORMAT:
+        raise CombouError(f"combou import {folder}: {EXPORT_FILE} is not a {FORMAT} index")
+
+    def check(path: Path, size: int, sha: str, what: str) -> None:
+        if not path.is_file():
+            raise CombouError(f"combou import {folder}: {what}: {path.relative_to(folder)} is missing")
+        if path.stat().st_size != size or file_digest(path) != sha:
+            raise CombouError(f"combou import {folder}: {what}: {path.relative_to(folder)} does not match "
+                              f"{EXPORT_FILE} (size or sha256)")
+
+    try:
+        for a in index["artifacts"]:
+            d = folder / "artifacts" / a["stage"] / a["key"]
+            for name, f in a["files"].items():
+                check(d / name, int(f["size"]), f["sha256"], f"{a['stage']} {a['key']}")
+            manifest = json.loads((d / MANIFEST).read_text())
+            if manifest.get("files") != {n: f for n, f in a["files"].items() if n != MANIFEST} \
+                    or manifest.get("key") != a["key"] or manifest.get("stage") != a["stage"]:
+                raise CombouError(f"combou import {folder}: {a['stage']} {a['key']}: its manifest does not match "
+                                  f"{EXPORT_FILE}")
+        for c in index["checkpoints"]:
+            check(folder / "scratch" / c["stage"] / c["key"] / CHECKPOINT, int(c["size"]), c["sha256"],
+                  f"{c['stage']} {c['key']} checkpoint")
+    except (KeyError, TypeError) as e:
+        raise CombouError(f"combou import {folder}: {EXPORT_FILE} lacks a field ({e})") from None
+    return index
+
+
+def import_export(store: ArtifactStore, folder: Path) -> dict[str, list]:
+    """Import a checked export into `store`: what was imported, kept (already there, or a later
+    checkpoint there) and left to regenerate."""
+    folder = Path(folder)
+    index = read_export(folder)
+    done: dict[str, list] = {"artifacts": [], "kept": [], "checkpoints": [], "regenerate": index["regenerate"]}
+    for a in index["artifacts"]:
+        if store.get(a["stage"], a["key"]) is not None:
+            done["kept"].append(a)
+            continue
+        final = store.entry_dir(a["stage"], a["key"])
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{a['key']}.tmp-"))
+        try:
+            for name in a["files"]:
+                (tmp / name).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(folder / "artifacts" / a["stage"] / a["key"] / name, tmp / name)
+            shutil.rmtree(final, ignore_errors=True)  # a corrupt leftover (store.get said absent)
+            os.replace(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        done["artifacts"].append(a)
+    for c in index["checkpoints"]:
+        mine = store.scratch_path(c["stage"], c["key"]) / CHECKPOINT
+        theirs = folder / "scratch" / c["stage"] / c["key"] / CHECKPOINT
+        if mine.exists() and _epoch(mine) >= int(c["epoch"]):
+            done["kept"].append(c)
+            continue
+        atomic_save(safe_load(theirs), mine)
+        done["checkpoints"].append(c)
+    return done
+
+
+def _epoch(path: Path) -> int:
+    try:
+        return int(safe_load(path)["epoch"])
+    except Exception:  # noqa: BLE001  an unreadable local checkpoint loses to the export's
+        return -1
+
+
+def describe(index: dict) -> list[str]:
+    """Lines for the CLI: sizes of what an export holds and of what it leaves out."""
+    mb = lambda n: f"{n / 2**20:.1f} MB"  # noqa: E731
+    art = sum(a["bytes"] for a in index["artifacts"])
+    ck = sum(c["size"] for c in index["checkpoints"])
+    lines = [f"{len(index['artifacts'])} artifact(s), {mb(art)}; {len(index['checkpoints'])} checkpoint(s), {mb(ck)}"]
+    for c in index["checkpoints"]:
+        lines.append(f"  {c['stage']} {c['key']}: epoch {c['epoch']} ({'finished' if c['finished'] else 'running'}), "
+                     f"{mb(c['size'])}")
+    for r in index["regenerate"]:
+        lines.append(f"  left out, regenerated by the next launch: {r['stage']} {r['name']} ({mb(r['bytes'])})")
+    return lines
+
+
+def parse_run(spec: str) -> tuple[str, str, int]:
+    """ENV/VARIANT/SEED, e.g. walker2d/v3/0."""
+    parts = spec.split("/")
+    if len(parts) != 3 or not parts[2].isdigit():
+        raise CombouError(f"run {spec!r}: expected ENV/VARIANT/SEED, e.g. walker2d/v3/0")
+    return parts[0], parts[1], int(parts[2])
+
+
+def runs_to_plans(cfg, specs: list[str], store: ArtifactStore) -> list[dict]:
+    from combou_core.variants import VARIANTS
+
+    from .stages import plan_run
+
+    plans = []
+    for spec in specs:
+        env, variant, seed = parse_run(spec)
+        if variant not in VARIANTS:
+            raise CombouError(f"run {spec!r}: unknown variant {variant!r}; choose from {', '.join(VARIANTS)}")
+        plans.append(plan_run(cfg, env, VARIANTS[variant], seed, store))
+    return plans
+
+
+def register(sub) -> None:
+    e = sub.add_parser("export", help="write the small files resuming runs needs (artifacts, checkpoints) to a folder")
+    e.add_argument("runs", nargs="+", metavar="ENV/VARIANT/SEED", help="runs planned under --profile/--set")
+    e.add_argument("out", metavar="DIR", help="the export folder (created; updated in place when it exists)")
+    e.add_argument("--profile", default="smoke", help="the runs' profile (pipeline/profiles/*.toml)")
+    e.add_argument("--set", action="append", metavar="KEY=VALUE", help="override, as for `combou grid`")
+    e.add_argument("--max-artifact-mb", type=float, default=20.0,
+                   help="artifacts larger than this are left out and regenerated by the next launch")
+    e.set_defaults(func=_cmd_export)
+    i = sub.add_parser("import", help="put an export's artifacts and checkpoints into COMBOU_HOME's store")
+    i.add_argument("folder", metavar="DIR")
+    i.set_defaults(func=_cmd_import)
+
+
+def _cmd_export(args) -> int:
+    from .config import load_config
+
+    cfg = load_config(args.profile, (), tuple(args.set or ()))
+    store = ArtifactStore()
+    plans = runs_to_plans(cfg, args.runs, store)
+    index = export_runs(store, plans, Path(args.out), args.max_artifact_mb)
+    print(f"export {args.out}: " + "\n".join(describe(index)))
+    return 0
+
+
+def _cmd_import(args, store: Optional[ArtifactStore] = None) -> int:
+    store = store or ArtifactStore()
+    done = import_export(store, Path(args.folder))
+    print(f"import {args.folder} into {store.root}: {len(done['artifacts'])} artifact(s) and "
+          f"{len(done['checkpoints'])} checkpoint(s) written, {len(done['kept'])} kept (already there), "
+          f"{len(done['regenerate'])} left to regenerate")
+    for c in done["checkpoints"]:
+        print(f"  {c['stage']} {c['key']}: resumes at epoch {c['epoch']}")
+    return 0
