@@ -181,7 +181,10 @@ def cmd_report(args) -> int:
     if args.drop_after_collapse:
         collapse = CollapseRule(tuple(_short(e) for e in args.collapse_envs), args.collapse_fraction,
                                 args.collapse_min_best)
-    md, pngs = write_report(args.name, args.out, collapse=collapse, include=args.include, include_at=include_at)
+    if any(e < 1 for e in args.at_epochs):
+        raise CombouError(f"--at-epochs: epochs must be >= 1, got {args.at_epochs}")
+    md, pngs = write_report(args.name, args.out, collapse=collapse, include=args.include, include_at=include_at,
+                            at_epochs=args.at_epochs)
     print(md)
     for p in pngs:
         print(p)
@@ -253,6 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "sweep point POINT (KEY=VALUE[,KEY=VALUE]), e.g. --include-at data.n_labeled=10000 "
                           "results/study: a sweep point that is another grid's default (it replaces an --include folder's copy of "
                           "the same run); repeatable")
+    rep.add_argument("--at-epochs", nargs="+", type=int, default=[], metavar="EPOCH",
+                     help="also read every run at these epochs (final and best up to each; the budget profile's "
+                          "milestones: 100 300 1000) and plot the final score against the budget (flows/milestones.py)")
     rep.add_argument("--drop-after-collapse", action="store_true",
                      help="the paper's Hopper rule: drop evaluations after a sudden collapse (flows/report.py; off by default)")
     rep.add_argument("--collapse-envs", nargs="+", default=["hopper"], help="envs the rule applies to")

@@ -65,6 +65,7 @@ from combou_core.evaluation import final_and_best
 from combou_core.variants import VARIANTS
 from pipeline.store import ArtifactStore, combou_home
 
+from .milestones import write_milestones
 from .report_files import included_records, write_evals
 from .sweep_report import axes_of, check_point, variant_order, write_sweep
 from .sweep_report import points as sweep_points
@@ -246,9 +247,10 @@ def iqm_interval(finals: dict[str, list[float]], reps: int = 2000, seed: int = 0
     return {k: (float(point[k][0]), float(ci[k][0, 0]), float(ci[k][1, 0])) for k in scores}
 
 
-def collect(name: str, parent_run_id: Optional[str] = None):
+def collect(name: str, parent_run_id: Optional[str] = None, unfinished: bool = False):
     """The grid's latest parent run and, per (env, variant, seed), the newest finished child run in the
-    experiment (a later `stage --downstream` or a rerun of one variant replaces only its own rows)."""
+    experiment (a later `stage --downstream` or a rerun of one variant replaces only its own rows);
+    with `unfinished`, the newest child whatever its state (a run still training, or stopped midway)."""
     if not Path(tracking_uri().removeprefix("sqlite:///")).exists() and tracking_uri().startswith("sqlite:"):
         raise CombouError(f"no MLflow store at {tracking_uri()}: run `combou grid --name {name}` first")
     tr = Tracker(name, create=False)
@@ -265,7 +267,7 @@ def collect(name: str, parent_run_id: Optional[str] = None):
     runs = c.search_runs([tr.experiment_id], filt, max_results=5000, order_by=["attributes.start_time DESC"])
     latest: dict = {}
     for r in runs:
-        if not (r.info.status == "FINISHED" or _diverged(r)):
+        if not (unfinished or r.info.status == "FINISHED" or _diverged(r)):
             continue
         ident = (r.data.tags.get("env"), r.data.tags.get("variant"), r.data.tags.get("seed"), _sweep_tags(r))
         latest.setdefault(ident, r)
@@ -509,7 +511,7 @@ def unit_of(recs: list[RunRecord], env: str) -> str:
 
 def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run_id: Optional[str] = None,
                  collapse: Optional[CollapseRule] = None, include: Sequence[str] = (),
-                 include_at: Sequence[tuple[dict, str]] = ()):
+                 include_at: Sequence[tuple[dict, str]] = (), at_epochs: Sequence[int] = ()):
     tr, parent, children = collect(name, parent_run_id)
     recs = [r for r in records(tr, children) if len(r.scores) or r.diverged]  # diverged before a first evaluation too
     definition = tr.client.get_run(parent).data.params.get("sweep")
@@ -536,12 +538,19 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
         for r in recs:
             if r.env in collapse.envs and not r.summary:
                 r.keep = collapse.cut(r.scores)
-    if not recs:
+    # At the milestones, runs still training count too: each is read only at the epochs it reached.
+    at_recs = ([r for r in records(tr, collect(name, parent_run_id, unfinished=True)[2]) if len(r.scores)]
+               if at_epochs else [])
+    if at_recs:
+        have = {r.ident for r in at_recs}
+        at_recs = sorted(at_recs + [r for r in recs if r.ident not in have], key=_order)
+    if not recs and not at_recs:
         raise CombouError(f"grid {parent} in {name!r} has no finished runs with evaluations to report")
     out = Path(out_dir) if out_dir else combou_home() / "reports" / name
     out.mkdir(parents=True, exist_ok=True)
     axes = axes_of(recs, [definition, *earlier_definitions(tr, parent)]) if any(r.sweep for r in recs) else []
-    md = table_markdown(name, parent, recs, collapse, axes)
+    md = (table_markdown(name, parent, recs, collapse, axes) if recs else
+          f"# {name}: no run has finished yet; the milestones below read the runs in progress\n")
     sweep_files: list[Path] = []
     if axes:
         overview, sweep_files = write_sweep([r for r in recs if r.sweep and not r.diverged], axes, out)
@@ -559,12 +568,17 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
             png = out / f"{kind}_{e}.png"
             _plot(recs, e, kind, png, tuple(sweep_points(recs, axes)) if axes else ("",))
             pngs.append(png)
+    if at_epochs:  # each run read at the budgets it reached (flows/milestones.py)
+        milestones, budget_pngs = write_milestones(at_recs, sorted(at_epochs), PAPER, out)
+        md += "\n" + milestones
+        pngs = budget_pngs + pngs
     full = md + "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in pngs) + "\n"
     gifs = policy_gifs(tr, recs, out / "videos")
     if gifs:
         full += "\n" + policies_markdown(gifs, out) + "\n"
     (out / "report.md").write_text(full)
-    for p in [out / "table1.md", out / "runs.csv", out / "evals.csv", out / "report.md", *pngs, *(f for f in sweep_files if f.suffix == ".csv")]:
+    for p in [out / "table1.md", out / "runs.csv", out / "evals.csv", out / "report.md", *pngs,
+              *([out / "milestones.md"] if at_epochs else []), *(f for f in sweep_files if f.suffix == ".csv")]:
         tr.log_artifact(parent, p, "report")
     for _, g in gifs:
         tr.log_artifact(parent, g, "report/videos")
