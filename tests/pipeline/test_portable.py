@@ -107,3 +107,26 @@ def test_the_export_command_writes_the_same_index_and_prints_sizes(exported, tmp
     assert [(a["stage"], a["key"]) for a in cli["artifacts"]] == [(a["stage"], a["key"]) for a in index["artifacts"]]
     assert main(["export", "hopper/nope/0", str(tmp_path / "x"), "--profile", "smoke"]) == 2
     assert "unknown variant 'nope'" in capsys.readouterr().err
+
+
+def test_an_export_with_the_model_buffer_resumes_a_killed_run_exactly_in_a_new_home(tmp_path):
+    """A run stopped at epoch 2 of 4, exported with its model buffer and resumed elsewhere, ends with
+    the metrics of the run trained straight to 4 epochs."""
+    straight_home, src, dst = tmp_path / "straight", tmp_path / "src", tmp_path / "dst"
+    store, calls = _calls(straight_home, 4)
+    run_plan([calls["train_combo"]], StageContext(store, progress=False))
+    expected = _history(store, calls["train_combo"])
+    # the source home: the same run, its checkpoint at epoch 2 (as a killed run leaves it)
+    s_store, s_calls = _calls(src, 2)
+    run_plan([s_calls["train_combo"]], StageContext(s_store, progress=False))
+    _, long = _calls(src, 4)
+    ck = src / "scratch" / "train_combo" / long["train_combo"].key / "checkpoint.pt"
+    ck.parent.mkdir(parents=True)
+    ck.write_bytes((src / "scratch" / "train_combo" / s_calls["train_combo"].key / "checkpoint.pt").read_bytes())
+    index = export_runs(s_store, [long], tmp_path / "e", model_buffer=True)
+    assert [c["model_buffer"] for c in index["checkpoints"] if c["key"] == long["train_combo"].key] == [True]
+    d_store, d_calls = _calls(dst, 4)
+    import_export(d_store, tmp_path / "e")
+    run_plan([d_calls["train_combo"]], StageContext(d_store, progress=False))
+    strip = lambda hs: [{k: v for k, v in h.items() if not k.startswith("time/")} for h in hs]  # noqa: E731
+    assert strip(_history(d_store, d_calls["train_combo"])) == strip(expected)
