@@ -175,14 +175,14 @@ def cmd_report(args) -> int:
     from .tracking import mark_stale_runs
 
     include_at = [(parse_point(point), folder) for point, folder in args.include_at]
+    if any(e < 1 for e in args.at_epochs):
+        raise CombouError(f"--at-epochs: epochs must be >= 1, got {args.at_epochs}")
     mark_stale_runs()  # a launch killed outright left its runs RUNNING
 
     collapse = None
     if args.drop_after_collapse:
         collapse = CollapseRule(tuple(_short(e) for e in args.collapse_envs), args.collapse_fraction,
                                 args.collapse_min_best)
-    if any(e < 1 for e in args.at_epochs):
-        raise CombouError(f"--at-epochs: epochs must be >= 1, got {args.at_epochs}")
     md, pngs = write_report(args.name, args.out, collapse=collapse, include=args.include, include_at=include_at,
                             at_epochs=args.at_epochs)
     print(md)

@@ -38,6 +38,13 @@ CASES = [
      "data.labeled_source 'deadbeef': not a generated source (expert, random, medium, medium-replay, medium-expert) "
      "and no dataset artifact matches 'deadbeef'"),
     ("negative-seed", ["grid", "--seeds", "-1"], "seeds must be >= 0"),
+    ("schedule-below-epochs", ["grid", "--set", "combo.epochs=10", "--set", "combo.schedule_epochs=5"],
+     "ComboConfig.schedule_epochs: must be an integer >= epochs (10)"),
+    ("unknown-conservative-form", ["grid", "--set", "combo.conservative_form=pairs"],
+     "ComboConfig.conservative_form: must be one of ['full', 'triplets'], got 'pairs'"),
+    ("report-at-epoch-zero", ["report", "--at-epochs", "100", "0"], "--at-epochs: epochs must be >= 1"),
+    ("import-not-a-folder", ["import", "/nonexistent/export"], "combou import /nonexistent/export: not a folder"),
+    ("export-bad-run", ["export", "hopper-b1-0", "/tmp/never-written"], "expected ENV/VARIANT/SEED"),
     ("missing-config-file", ["grid", "--config", "/nonexistent/c.toml"], "config file /nonexistent/c.toml does not exist"),
     ("zero-workers", ["grid", "--workers", "0"], "--workers must be >= 1"),
     ("unknown-matmul-precision", ["grid", "--set", "run.matmul_precision=fp16"],
