@@ -88,7 +88,7 @@ def locate_split(env: str, profile: str, overrides: list[str], home: str | None,
     """The study's split artifact directory for `env` (read-only unless `make`)."""
     from combou_core.variants import VARIANTS
     from pipeline.config import load_config
-    from pipeline.stages import plan_run
+    from pipeline.plan import plan_run
     from pipeline.store import ArtifactStore
 
     cfg = load_config(profile, overrides=tuple(overrides))
@@ -97,7 +97,8 @@ def locate_split(env: str, profile: str, overrides: list[str], home: str | None,
     call = plan_run(cfg, env, VARIANTS["v2"], 0, store)["split"]
     d = store.entry_dir("split", call.key)
     if not _complete(d) and make:
-        from pipeline.stages import StageContext, run_plan
+        from pipeline.runner import run_plan
+        from pipeline.stages import StageContext
 
         log(f"computing split {call.key} for {env} ({profile}) in {store.root} ...")
         run_plan([call], StageContext(store, threads=1, progress=True))

@@ -37,7 +37,9 @@ def main() -> None:
     torch.set_num_threads(1)
     from combou_core.variants import VARIANTS
     from pipeline.config import load_config
-    from pipeline.stages import StageContext, plan_run, run_plan, run_stage
+    from pipeline.plan import plan_run
+    from pipeline.runner import run_plan, run_stage
+    from pipeline.stages import StageContext
     from pipeline.store import ArtifactStore
 
     store = ArtifactStore(home)

@@ -165,7 +165,7 @@ class VariantSpec:
     @property
     def uses_unlabeled(self) -> bool:
         """Whether any stage of the run reads U. One that does not (b1, cql, bc) is planned on a split
-        of L alone: U's source and size are in none of its keys (pipeline/stages.py, plan_run)."""
+        of L alone: U's source and size are in none of its keys (pipeline/plan.py, plan_run)."""
         return self.policy_reads_unlabeled or "U" in self.dynamics_data or "U" in self.reward_data
 
     def to_dict(self) -> dict:

@@ -114,7 +114,7 @@ def _print_outcome(out) -> int:
 
 def _print_dry_run(name: str, planned) -> int:
     """Per run, the stages that would not come from the cache; then the unique stage calls by state."""
-    from pipeline.stages import CALL_STATES
+    from pipeline.runner import CALL_STATES
 
     print(f"dry run of grid {name}: {len(planned)} run(s); nothing was computed, written or started")
     kinds = {}

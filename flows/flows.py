@@ -1,7 +1,7 @@
 """The Prefect flow: a variant × env × seed grid (× sweep point) as a DAG of stage tasks over the
 artifact store.
 
-Every stage call's artifact key is known before anything runs (`pipeline.stages.plan_run`), so the
+Every stage call's artifact key is known before anything runs (`pipeline.plan.plan_run`), so the
 flow submits each unique stage once, however many runs need it, with its inputs as `wait_for`. The
 Prefect cache key is the artifact key: a stage done before shows as Cached in Prefect. Identical
 stages started by two flows at once compute once (SERIALIZABLE isolation with a file-system lock
@@ -32,8 +32,9 @@ from combou_core.errors import CombouError  # noqa: E402
 from combou_core.variants import VARIANTS, VariantSpec, family  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
 from pipeline.remote import mirror_from_env  # noqa: E402
-from pipeline.stages import (POLICY_STAGES, TRAINING_STAGES, CallState, StageCall, StageContext, call_state,  # noqa: E402
-                             calls_of, plan_calls, plan_run, policy_call, run_stage, stage_precision)
+from pipeline.plan import calls_of, plan_calls, plan_run, policy_call  # noqa: E402
+from pipeline.runner import CallState, call_state, run_stage  # noqa: E402
+from pipeline.stages import POLICY_STAGES, TRAINING_STAGES, StageCall, StageContext, stage_precision  # noqa: E402
 from pipeline.sweep import Sweep, SweepPoint  # noqa: E402
 from pipeline.store import ArtifactStore, combou_home  # noqa: E402
 

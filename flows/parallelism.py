@@ -43,7 +43,7 @@ def grid_width(plans: dict) -> int:
     """Stages a grid can run at once: its distinct dynamics + reward models (trained side by side),
     or its distinct policy runs (COMBO, CQL or BC), whichever is more. `plans`: plan_run's calls per
     run; model-free runs have no model stages."""
-    from pipeline.stages import policy_call
+    from pipeline.plan import policy_call
 
     models = {calls[s].key for calls in plans.values() for s in ("train_dynamics", "train_reward") if s in calls}
     runs = {policy_call(calls).key for calls in plans.values()}

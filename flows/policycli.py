@@ -89,7 +89,8 @@ def _check_writable(directory: Path) -> None:
 # --- the commands ----------------------------------------------------------------------------------
 def cmd_render(args) -> int:
     from combou_core.video import GIF_WIDTH, render_policy, require_gl, video_name
-    from pipeline.stages import final_eval_seed, load_policy
+    from pipeline.plan import final_eval_seed
+    from pipeline.stages import load_policy
     from pipeline.store import combou_home
 
     from .tracking import Tracker
@@ -122,7 +123,8 @@ def cmd_render(args) -> int:
 
 def cmd_evaluate(args) -> int:
     from combou_core.evaluation import evaluate
-    from pipeline.stages import final_eval_seed, load_policy
+    from pipeline.plan import final_eval_seed
+    from pipeline.stages import load_policy
 
     from .tracking import Tracker
 
@@ -259,7 +261,7 @@ def _from_store(args, env_id: str, variant: str, seed: int) -> StoredPolicy:
     from combou_core.envs import short_name
     from combou_core.variants import VARIANTS
     from pipeline.config import load_config
-    from pipeline.stages import plan_run, policy_call
+    from pipeline.plan import plan_run, policy_call
     from pipeline.store import ArtifactStore
 
     from .tracking import tracking_uri

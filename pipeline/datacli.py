@@ -98,14 +98,16 @@ def _store_or_reuse(store: ArtifactStore, config: dict, make, name=None) -> int:
 def cmd_generate(args) -> int:
     from combou_core.envs import resolve_env_id
     from pipeline import expert as expert_mod
-    from pipeline.stages import StageContext, generation_call, run_stage  # the pipeline's own stage
+    from pipeline.plan import generation_call  # the pipeline's own stage
+    from pipeline.runner import run_stage
+    from pipeline.stages import StageContext
 
     env_id = resolve_env_id(args.env)
     if args.kind == "expert":
         expert_mod.load_expert(env_id, args.expert_dir)  # fails early, with the hint to train one
     n = args.n
     if n is None:
-        from pipeline.stages import medium_replay_size
+        from pipeline.plan import medium_replay_size
 
         n = medium_replay_size(env_id) if args.kind == "medium-replay" else 1_000_000
     call = generation_call(env_id, args.kind, n, args.seed, args.expert_dir)

@@ -3,7 +3,7 @@
 A sweep is a list of axes (key, values); its points are their cartesian product, each a whole config
 (the base config with the point's values set), built and validated before anything runs. The grid
 multiplies the points by env × variant × seed. Stages shared by several points are computed once
-because a stage's key hashes only the config that stage reads (`pipeline.stages.plan_run`): a
+because a stage's key hashes only the config that stage reads (`pipeline.plan.plan_run`): a
 `combo.cql_weight` sweep shares the data, dynamics and reward models, a `data.n_labeled` sweep the
 generated U data.
 

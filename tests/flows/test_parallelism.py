@@ -7,7 +7,7 @@ import pytest
 from combou_core.variants import VARIANTS
 from flows.parallelism import choose_parallelism, grid_width, usable_cores
 from pipeline.config import load_config
-from pipeline.stages import plan_run
+from pipeline.plan import plan_run
 from pipeline.store import ArtifactStore
 
 

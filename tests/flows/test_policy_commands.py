@@ -21,7 +21,8 @@ from flows.cli import main
 from flows.flows import grid
 from flows.tracking import Tracker
 from pipeline.config import load_config
-from pipeline.stages import final_eval_seed, load_policy, plan_run
+from pipeline.plan import final_eval_seed, plan_run
+from pipeline.stages import load_policy
 from pipeline.store import ArtifactStore
 
 NAME = "t-video"

@@ -305,7 +305,7 @@ def test_a_dry_run_says_what_would_run_and_runs_nothing(n_grid, smoke_cfg, home,
     11: no test trains it.)"""
     from combou_core.checkpoint import atomic_save
     from combou_core.variants import VARIANTS
-    from pipeline.stages import calls_of, plan_run
+    from pipeline.plan import calls_of, plan_run
     from pipeline.store import ArtifactStore
 
     sweep = load_sweep(sweeps=("data.n_labeled=500,5000",))

@@ -18,7 +18,7 @@ from pipeline.dataset import DataError, episode_returns
 from pipeline.expert import EXPERT_SAC, MEDIUM_DIR, SHIPPED_DIR, forward_speed, save_expert, train_medium
 from pipeline.generate import generate_expert, generate_medium_expert, generate_medium_replay, generate_policy
 from pipeline.replay import record_buffer, replay_buffer
-from pipeline.stages import plan_run
+from pipeline.plan import plan_run
 from pipeline.store import ArtifactStore
 
 # The envs with a medium policy shipped in pipeline/experts/medium/ (each is checked against its card;

@@ -1,4 +1,4 @@
-"""The plan of a run (`pipeline.stages.plan_run`): which stages each variant needs, which artifacts
+"""The plan of a run (`pipeline.plan.plan_run`): which stages each variant needs, which artifacts
 variants share, which settings enter which keys, and the five paper variants' keys pinned."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import pytest
 
 from combou_core.variants import ABLATIONS, BASELINES, PAPER_VARIANTS, VARIANTS
 from pipeline.config import load_config
-from pipeline.stages import plan_run, policy_call
+from pipeline.plan import plan_run, policy_call
 from pipeline.store import ArtifactStore
 
 MODEL_STAGES = {"train_dynamics", "train_reward", "label_unlabeled"}

@@ -8,7 +8,8 @@ import pytest
 from combou_core import precision
 from combou_core.variants import VARIANTS
 from pipeline.config import load_config
-from pipeline.stages import TRAINING_STAGES, plan_run
+from pipeline.plan import plan_run
+from pipeline.stages import TRAINING_STAGES
 from pipeline.store import ArtifactStore
 
 # Keys of artifacts a store made before the setting existed holds (the study profile's, computed with

@@ -104,7 +104,9 @@ def test_a_second_store_pulls_every_stage_from_the_mirror(tmp_path, monkeypatch)
     """Two machines with separate disks and one object store: the second computes nothing."""
     from combou_core.variants import VARIANTS
     from pipeline.config import load_config
-    from pipeline.stages import StageContext, plan_run, run_plan
+    from pipeline.plan import plan_run
+    from pipeline.runner import run_plan
+    from pipeline.stages import StageContext
 
     monkeypatch.setenv("COMBOU_REMOTE", "memory://combou-test-mirror-run-plan")
     cfg = load_config("smoke", overrides=("combo.epochs=1", "data.n_unlabeled=3000", "data.n_labeled=600"))
@@ -125,7 +127,8 @@ def test_call_state_reads_the_store_the_mirror_and_checkpoints_and_writes_nothin
     """What a dry run reports for a call: cached locally, in the mirror (pushed by another machine),
     resuming at its checkpoint's epoch (or from one that does not load), or to compute."""
     from combou_core.checkpoint import atomic_save
-    from pipeline.stages import StageCall, call_state
+    from pipeline.runner import call_state
+    from pipeline.stages import StageCall
 
     here, there = ArtifactStore(tmp_path / "here"), ArtifactStore(tmp_path / "there")
     call = StageCall("train_combo", {"a": 1})

@@ -1,6 +1,6 @@
 """Reliability of stages over the store: kill and resume, corrupt entries, divergence.
 
-Stages run through `pipeline.stages` directly (no Prefect), in-process or in a subprocess that the
+Stages run through `pipeline.runner` directly (no Prefect), in-process or in a subprocess that the
 test kills with SIGKILL."""
 
 import json
@@ -17,7 +17,9 @@ import pytest
 from combou_core.checkpoint import DivergenceError
 from combou_core.variants import VARIANTS
 from pipeline.config import load_config
-from pipeline.stages import StageContext, plan_run, run_plan
+from pipeline.plan import plan_run
+from pipeline.runner import run_plan
+from pipeline.stages import StageContext
 from pipeline.store import ArtifactStore
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -27,7 +29,9 @@ SCRIPT = """
 import json, sys
 from combou_core.variants import VARIANTS
 from pipeline.config import load_config
-from pipeline.stages import StageContext, plan_run, run_plan
+from pipeline.plan import plan_run
+from pipeline.runner import run_plan
+from pipeline.stages import StageContext
 from pipeline.store import ArtifactStore
 store = ArtifactStore()
 cfg = load_config("smoke", overrides=tuple(json.loads(sys.argv[1])))

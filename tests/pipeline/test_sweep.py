@@ -5,7 +5,7 @@ import pytest
 from combou_core.config import ConfigError
 from combou_core.variants import VARIANTS
 from pipeline.config import load_config
-from pipeline.stages import plan_run
+from pipeline.plan import plan_run
 from pipeline.store import ArtifactStore
 from pipeline.sweep import load_sweep, split_values
 
