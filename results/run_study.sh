@@ -85,11 +85,11 @@ CODE="$STUDY/code-${head:0:12}"  # one snapshot per commit: a step still running
 ) 9>"$STUDY/.snapshot.lock"
 cd "$CODE"
 export COMBOU_HOME="${COMBOU_HOME:-$STUDY/home}" PYTHONPATH="$CODE" OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE
-# `nice` orders processes within one session only while the kernel groups them by session
-# (/proc/sys/kernel/sched_autogroup_enabled = 1): a niced study started with setsid took half the cores
-# from a test suite in another session (`python bench/autogroup_nice.py`: a niced busy loop in its own
-# session got 50% of a shared core; with its session's group niced, 1%). So a study launched in a
-# session of its own (`setsid nohup bash results/run_study.sh STEP ...`) lowers its session's group too;
+# `nice` orders processes only within one scheduler group while the kernel groups them by login
+# session (/proc/sys/kernel/sched_autogroup_enabled = 1): a niced study started with setsid took half
+# the cores from a test suite started elsewhere (`python bench/autogroup_nice.py`: a niced busy loop
+# started with setsid got half of a shared core; with its group niced too, 1%). So a study launched
+# with setsid (`setsid nohup bash results/run_study.sh STEP ...`) lowers its own group's priority;
 # run from a terminal it leaves the terminal's group alone.
 leader="$(ps -o args= -p "$(ps -o sid= -p $$ | tr -d ' ')" 2>/dev/null || true)"
 case "$leader" in
