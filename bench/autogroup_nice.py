@@ -4,7 +4,7 @@ With the kernel's autogroup scheduling (/proc/sys/kernel/sched_autogroup_enabled
 shared between sessions, and a process's nice value orders it only within its own session. So a study
 started with `setsid nohup nice -n 10 ...` competes as an equal with a test suite in another session.
 This pins two busy loops, each in a session of its own, to one core and prints the CPU time each got:
-first with the background one niced only, then with its session's group niced as well (what
+first with the background one niced only, then with the group of its session niced as well (what
 results/run_study.sh does for a detached study).
 
     python bench/autogroup_nice.py [--seconds 6]
@@ -41,7 +41,7 @@ def main() -> None:
     args = parser.parse_args()
     enabled = Path("/proc/sys/kernel/sched_autogroup_enabled")
     print(f"sched_autogroup_enabled: {enabled.read_text().strip() if enabled.exists() else 'absent'}")
-    for label, group_nice in ((f"nice {NICE}", None), (f"nice {NICE} + its session's group at {NICE}", NICE)):
+    for label, group_nice in ((f"nice {NICE}", None), (f"nice {NICE} + the group of its session at {NICE}", NICE)):
         background, foreground = spin(group_nice, NICE), spin(None, 0)
         try:
             time.sleep(args.seconds)

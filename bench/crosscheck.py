@@ -1,4 +1,4 @@
-"""Cross-checks for issue 13 ("results"): behaviour cloning and d3rlpy 1.1.1's COMBO on a study's L/U split.
+"""Cross-checks of the study (results/): behaviour cloning and d3rlpy 1.1.1's COMBO on a study's L/U split.
 
     # once (~3 min): bench/.venv-d3rlpy with d3rlpy 1.1.1 (a benchmark tool, never a project dependency)
     bash bench/setup_d3rlpy.sh

@@ -170,7 +170,7 @@ def _add_relu_(x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     1024, 256) chunk, 1 thread, Intel Xeon (Sapphire Rapids): bmm + this 0.72 ms against
     baddbmm + relu_ 0.97 ms (oneDNN's bias-initialised bf16 accumulation is slow). fp32 keeps
     baddbmm + relu_: its arithmetic stays what it was, and on the AMD Zen 1 this form measured 1%
-    slower in fp32 (bench/RESULTS.md, session 4)."""
+    slower in fp32 (bench/RESULTS.md, set S4)."""
     return torch.ops.aten._add_relu_(x, bias)
 
 

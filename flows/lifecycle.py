@@ -162,7 +162,7 @@ def _start_reaper():
     """The launch's reaper (flows/reaper.py), in its own session; its stdin is our pipe to dismiss it.
     The launch's mark goes into the environment first, for every process started from now on; only
     while this is the one thread (as in the CLI, before Prefect or MLflow is imported): a thread that
-    read os.environ meanwhile could fail (issue 14's start-up race)."""
+    read os.environ meanwhile could fail (the start-up race fixed in b43fe33)."""
     global _reaper_pid, _mark
     import subprocess
 

@@ -16,7 +16,7 @@ MODEL_STAGES = {"train_dynamics", "train_reward", "label_unlabeled"}
 # the run (dataset, split, dynamics, reward, labels, train_combo). These are the keys of the running
 # study's cached artifacts (study profile) and of the smoke grid, computed before the baselines' rows
 # and columns were added to the variant table: a change here invalidates every cached run. They
-# changed once on purpose (session 17): a stage that reads no U takes a split of L alone, so b1's
+# changed once on purpose (c0af31d): a stage that reads no U takes a split of L alone, so b1's
 # keys and the R[L] of b2, v1 and v3 lost U's source and size (v2's, all on L∪U, are as they were).
 # Before it: study b1 b6c1fbbcfad5ab518696, b2 1c2db233d212f7f945ad, v1 aab715f50266a2fe6fa8,
 # v3 acf93b2564bad68f834d; smoke b1 8145b21237043548fd37, b2 3f0319f2551178531bf3,

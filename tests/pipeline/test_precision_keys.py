@@ -14,8 +14,8 @@ from pipeline.store import ArtifactStore
 
 # Keys of artifacts a store made before the setting existed holds (the study profile's, computed with
 # the code of commit 26c3d56): a change that moved them would recompute a whole study. The profile
-# then rolled out 1 step on Walker2d (5 since session 8: other walker2d COMBO keys, on purpose), so
-# the walker2d key is checked with that setting given explicitly. Session 17 moved these on purpose:
+# then rolled out 1 step on Walker2d (5 since 118dffa: other walker2d COMBO keys, on purpose), so
+# the walker2d key is checked with that setting given explicitly. Commit c0af31d moved these on purpose:
 # b1's stages and every R[L] read a split of L alone (tests/pipeline/test_plan.py has the old keys).
 STUDY_THEN = ('env_overrides={"walker2d": {"combo.rollout.horizon": 1}}',)
 STUDY_KEYS = {("hopper", "b1", 0, "train_dynamics"): "4bf99a87fe11b4848414",
