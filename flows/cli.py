@@ -114,7 +114,7 @@ def _print_outcome(out) -> int:
 
 def _print_dry_run(name: str, planned) -> int:
     """Per run, the stages that would not come from the cache; then the unique stage calls by state."""
-    from pipeline.stages import CALL_STATES
+    from pipeline.runner import CALL_STATES
 
     print(f"dry run of grid {name}: {len(planned)} run(s); nothing was computed, written or started")
     kinds = {}
@@ -205,7 +205,7 @@ def cmd_ui(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from pipeline import datacli, portable
+    from pipeline import datacli, portablecli
 
     from . import policycli
 
@@ -278,7 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     policycli.register(sub)
     datacli.register(sub)
-    portable.register(sub)
+    portablecli.register(sub)
     return p
 
 

@@ -16,7 +16,9 @@ import torch
 from combou_core.variants import VARIANTS
 from pipeline.config import load_config
 from pipeline.extend import finished_prefix
-from pipeline.stages import StageContext, plan_run, run_plan
+from pipeline.plan import plan_run
+from pipeline.runner import run_plan
+from pipeline.stages import StageContext
 from pipeline.store import ArtifactStore
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -26,7 +28,9 @@ SCRIPT = """
 import json, sys
 from combou_core.variants import VARIANTS
 from pipeline.config import load_config
-from pipeline.stages import StageContext, plan_run, run_plan
+from pipeline.plan import plan_run
+from pipeline.runner import run_plan
+from pipeline.stages import StageContext
 from pipeline.store import ArtifactStore
 store = ArtifactStore()
 calls = plan_run(load_config("smoke", overrides=tuple(json.loads(sys.argv[1]))), "hopper", VARIANTS["b1"], 0, store)

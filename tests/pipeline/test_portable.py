@@ -11,7 +11,9 @@ from combou_core.variants import VARIANTS
 from flows.cli import main
 from pipeline.config import load_config
 from pipeline.portable import EXPORT_FILE, export_runs, import_export
-from pipeline.stages import StageContext, plan_run, run_plan
+from pipeline.plan import plan_run
+from pipeline.runner import run_plan
+from pipeline.stages import StageContext
 from pipeline.store import ArtifactStore
 
 BASE = ("combo.checkpoint_every=1", "combo.steps_per_epoch=40", "combo.schedule_epochs=4", "combo.eval_every=1")
