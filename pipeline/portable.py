@@ -64,8 +64,26 @@ def export_runs(store: ArtifactStore, plans: Iterable[dict], out: Path, max_arti
                     continue
                 seen.add((call.stage, call.key))
                 _export_call(store, call, out, index, max_artifact_mb, model_buffer)
-    (out / EXPORT_FILE).write_text(json.dumps(index, indent=1, sort_keys=True))
+    _merge_earlier(out, index)
+    tmp = out / f".{EXPORT_FILE}.tmp"
+    tmp.write_text(json.dumps(index, indent=1, sort_keys=True))
+    os.replace(tmp, out / EXPORT_FILE)  # an export interrupted midway keeps its earlier, consistent index
     return index
+
+
+def _merge_earlier(out: Path, index: dict) -> None:
+    """Keep what an earlier export into the same folder listed and this one did not (other runs, other
+    settings): one folder can collect a whole study, export by export."""
+    path = out / EXPORT_FILE
+    try:
+        earlier = json.loads(path.read_text()) if path.exists() else {}
+    except json.JSONDecodeError:
+        earlier = {}
+    if earlier.get("format") != FORMAT:
+        return
+    for part in ("artifacts", "checkpoints", "regenerate"):
+        have = {(e["stage"], e["key"]) for e in index[part]}
+        index[part] = [e for e in earlier.get(part, []) if (e["stage"], e["key"]) not in have] + index[part]
 
 
 def _export_call(store: ArtifactStore, call, out: Path, index: dict, max_artifact_mb: float,

@@ -36,6 +36,8 @@ STEPS=(
   "budget-hopper|hopper b1 v1 v2 v3 seed 0, --profile budget --name budget (1000 epochs); report at epochs 100 300 1000"
   "budget-seed1|seed 1 of b1 b2 v1 v2 v3 on both envs, --profile budget --name budget --set combo.epochs=300"
   "budget-b2|b2 seed 0 on both envs, --profile budget --name budget --set combo.epochs=300"
+  "budget-export|the budget runs' artifacts and checkpoints into results/budget/state (commit it to move the study)"
+  "budget-import|results/budget/state into COMBOU_HOME's store: a fresh machine resumes the budget runs from it"
   "triplets|hopper and walker2d b1 seeds 0-1, --profile study --name study-triplets --set combo.conservative_form=triplets"
   "bf16-walker2d|walker2d b1 v1 seeds 0-1, --profile study --name study-bf16-walker2d --set run.matmul_precision=bf16"
 )
@@ -248,6 +250,19 @@ do_budget-b2() {
     --set combo.epochs=300 --runner process --workers "$WORKERS"
   budget_report
 }
+budget_runs() {  # SEED VARIANT...: ENV/VARIANT/SEED on both envs
+  local seed=$1 e v; shift
+  for e in hopper walker2d; do for v in "$@"; do echo "$e/$v/$seed"; done; done
+}
+do_budget-export() {
+  # What resuming needs, without the 1M random data set and the L∪U split (regenerated) and without
+  # the model buffers (refilled on resume): docs/signals.md, "Moving a run to another machine".
+  local out="$ROOT/results/budget/state"
+  combou export $(budget_runs 0 b1 v1 v2 v3) "$out" --profile budget
+  combou export $(budget_runs 1 b1 b2 v1 v2 v3) "$out" --profile budget --set combo.epochs=300
+  combou export $(budget_runs 0 b2) "$out" --profile budget --set combo.epochs=300
+}
+do_budget-import() { combou import "$ROOT/results/budget/state"; }
 do_triplets() {
   # The conservative term in OfflineRL-Kit's form (a logsumexp over each repeat's 3 values).
   combou grid --envs hopper walker2d --variants b1 --seeds 0 1 --profile study --name study-triplets \

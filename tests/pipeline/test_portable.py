@@ -132,3 +132,19 @@ def test_an_export_with_the_model_buffer_resumes_a_killed_run_exactly_in_a_new_h
     run_plan([d_calls["train_combo"]], StageContext(d_store, progress=False))
     strip = lambda hs: [{k: v for k, v in h.items() if not k.startswith("time/")} for h in hs]  # noqa: E731
     assert strip(_history(d_store, d_calls["train_combo"])) == strip(expected)
+
+
+def test_exports_into_one_folder_collect_their_runs(exported, tmp_path):
+    """Two exports of different runs into one folder: the index lists both, and imports both."""
+    import shutil
+
+    home = shutil.copytree(exported[0], tmp_path / "home")  # this test trains there: the fixture's stays as it was
+    out = tmp_path / "both"
+    export_runs(ArtifactStore(home), [_calls(home, 2)[1]], out)
+    store4, calls4 = _calls(home, 4)
+    run_plan([calls4["train_combo"]], StageContext(store4, progress=False))  # extends the 2-epoch run
+    index = export_runs(store4, [calls4], out)
+    keys = {c["key"] for c in index["checkpoints"]}
+    assert keys == {_calls(home, 2)[1]["train_combo"].key, calls4["train_combo"].key}
+    done = import_export(ArtifactStore(tmp_path / "new"), out)
+    assert {c["key"] for c in done["checkpoints"]} == keys
