@@ -27,6 +27,7 @@ docs/performance.md).
 from __future__ import annotations
 
 import contextlib
+import functools
 from typing import Iterator, Optional
 
 import torch
@@ -114,6 +115,27 @@ def key_entry(setting: str) -> dict[str, str]:
     experiment on every CPU, the manifest says what ran), the setting itself when it was asked for."""
     check_setting(setting)
     return {} if setting == "auto" else {"matmul_precision": setting}
+
+
+@functools.lru_cache(maxsize=None)
+def bf16_rounds_products() -> bool:
+    """Whether the `bf16` setting rounds float32 GEMM inputs to bf16 on this CPU, measured once per
+    process on one 256x256x256 product. AMX does (relative error ~2e-3). oneDNN's AVX512_BF16 path
+    does not here (AMD EPYC family 26, torch 2.13.0): it keeps fp32 products (~3e-7) and runs them at
+    ~2.2x MKL's fp32 rate, so on that CPU `bf16` is a faster fp32, not a bf16 experiment."""
+    if not bf16_kernels():
+        return False
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(256, 256, generator=g), torch.randn(256, 256, generator=g)
+    with matmul_precision("bf16"):
+        out = a @ b
+    ref = a.double() @ b.double()
+    return float((out.double() - ref).norm() / ref.norm()) > 1e-4
+
+
+def products(resolved: str) -> str:
+    """What the GEMM products of a stage run at `resolved` were: "bf16" (inputs rounded) or "fp32"."""
+    return "bf16" if resolved == "bf16" and bf16_rounds_products() else "fp32"
 
 
 def current() -> str:

@@ -377,6 +377,7 @@ def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple, po
         art = policy if stage == pol.stage else store.get(stage, calls[stage].key, verify=False)
         if art is not None:  # artifacts made before the setting existed ran in fp32
             tracker.set_tag(run_id, f"matmul_precision.{stage}", art.manifest.get("matmul_precision", "highest"))
+            tracker.set_tag(run_id, f"matmul_products.{stage}", art.manifest.get("matmul_products", "fp32"))
     cpu = policy.manifest.get("versions", {}).get("cpu")  # the CPU that trained the policy (finished it, if resumed elsewhere)
     if cpu:
         tracker.set_tag(run_id, "cpu", cpu)

@@ -113,7 +113,7 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
         prec = stage_precision(call.stage, call.config.get("matmul_precision") or ctx.matmul_precision, ctx.device)
         manifest = {"version": STAGES[call.stage].version, "config": call.config, "name": call.label,
                     "inputs": {n: c.key for n, c in call.inputs}, "versions": _versions(),
-                    "matmul_precision": prec}
+                    "matmul_precision": prec, "matmul_products": precision.products(prec)}
         with store.writer(call.stage, key, manifest) as out, precision.matmul_precision(prec):
             metrics = STAGES[call.stage].compute(call, inputs, out, ctx, scratch)
             manifest["metrics"] = metrics

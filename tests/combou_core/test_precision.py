@@ -168,3 +168,14 @@ def test_the_cpu_model_names_the_family_and_model_of_the_first_processor():
     # Without the numbers (not x86) the name alone; with no name at all, the platform's word.
     assert precision.cpu_model("processor\t: 0\nmodel name\t: Some ARM core\n") == "Some ARM core"
     assert precision.cpu_model("") != ""
+
+
+def test_the_manifest_word_for_products_follows_what_the_cpu_did():
+    """`products` says "bf16" only where the bf16 setting measurably rounds a product on this CPU (AMX),
+    "fp32" where it is oneDNN's fp32 kernel (AVX512_BF16 alone) or fp32 was asked for."""
+    with precision.matmul_precision("bf16"):
+        out, ref = _products()["mm"]
+    rounded = _rel(out, ref) > 1e-4
+    assert precision.bf16_rounds_products() == rounded
+    assert precision.products("bf16") == ("bf16" if rounded else "fp32")
+    assert precision.products("highest") == "fp32"
