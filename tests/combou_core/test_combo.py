@@ -280,7 +280,8 @@ def test_the_actor_cosine_spans_schedule_epochs_not_the_runs_epochs(pendulum_com
 
 def test_a_checkpoint_without_its_model_buffer_is_refilled_to_its_size(pendulum_combo_data, tmp_path):
     """A portable export leaves the model buffer out: the resumed trainer rolls out `retain` rounds of
-    its restored policy, so the buffer has the size the uninterrupted run's had."""
+    its restored policy, so the buffer holds about what the uninterrupted run's held (rollouts that
+    terminate early add fewer rows: more than `retain - 1` rounds' worth, at most the capacity)."""
     ckpt = tmp_path / "c.pt"
     tr = ComboTrainer(pendulum_combo_data, tiny_combo_config(), VARIANTS["b1"], None, seed=0, checkpoint=ckpt)
     list(tr.run())
@@ -289,6 +290,9 @@ def test_a_checkpoint_without_its_model_buffer_is_refilled_to_its_size(pendulum_
     st["model_buffer"] = {}
     torch.save(st, ckpt)
     back = ComboTrainer(pendulum_combo_data, tiny_combo_config(epochs=3), VARIANTS["b1"], None, seed=0, checkpoint=ckpt)
-    assert back.buffer_refilled and back.epoch == 2 and back.model_buffer.size == full
+    cfg = tiny_combo_config().rollout
+    per_round = cfg.start_states * cfg.horizon
+    assert back.buffer_refilled and back.epoch == 2
+    assert per_round * (cfg.retain - 1) < back.model_buffer.size <= min(full, per_round * cfg.retain)
     for p, q in zip(back.agent.parameters(), tr.agent.parameters()):
         assert torch.equal(p, q)
