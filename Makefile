@@ -2,9 +2,10 @@
 VENV    ?= .venv
 PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
-DEMO_HOME ?= $(CURDIR)/.combou
+# The store every target uses: COMBOU_HOME when set (as for `combou` itself), else ./.combou here.
+COMBOU_HOME ?= $(CURDIR)/.combou
 
-.PHONY: install demo test bench bench-d3rlpy topology lint clean
+.PHONY: install demo test test-suite wheel-check bench bench-d3rlpy topology lint clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -16,19 +17,28 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The smoke grid (hopper, all five variants) on embedded Prefect + MLflow, then the report.
+# The smoke grid (hopper, all five variants) on embedded Prefect + MLflow, then the report. The smoke
+# profile (3 epochs x 50 steps) checks that everything runs; its scores are not results.
 demo: install
-	COMBOU_HOME=$(DEMO_HOME) OMP_NUM_THREADS=1 $(VENV)/bin/combou grid --envs hopper --variants all --seeds 0 --profile smoke --name demo
-	COMBOU_HOME=$(DEMO_HOME) $(VENV)/bin/combou report --name demo
+	@echo "make demo: the store is $(COMBOU_HOME) (set COMBOU_HOME to use another)"
+	COMBOU_HOME=$(COMBOU_HOME) OMP_NUM_THREADS=1 $(VENV)/bin/combou grid --envs hopper --variants all --seeds 0 --profile smoke --name demo
+	COMBOU_HOME=$(COMBOU_HOME) $(VENV)/bin/combou report --name demo
 	@echo
-	@echo "Artifacts: $(DEMO_HOME)/artifacts   Report: $(DEMO_HOME)/reports/demo/report.md"
-	@echo "Browse the runs: COMBOU_HOME=$(DEMO_HOME) $(VENV)/bin/combou ui --name demo --open   (it prints the runs table's URL)"
+	@echo "Wrote to $(COMBOU_HOME): artifacts in artifacts/, the report in reports/demo/report.md"
+	@echo "Browse the runs: COMBOU_HOME=$(COMBOU_HOME) $(VENV)/bin/combou ui --name demo --open   (it prints the runs table's URL)"
 
 # One test file per worker process (--dist loadfile: a module's fixtures, e.g. the signal chains' shared
 # reference run, are built once), as many workers as cores up to 4. Most of the suite's time is
 # launches (interpreter, Prefect, MLflow start-up) that one process ran one after another.
-test: install
+# Then the wheel check: the wheel built, installed in a clean venv outside the checkout, and a smoke
+# run from there (.ci/wheel_check.sh).
+test: test-suite wheel-check
+
+test-suite: install
 	OMP_NUM_THREADS=1 $(VENV)/bin/pytest -q --durations=15 -n auto --maxprocesses=4 --dist loadfile
+
+wheel-check: install
+	PY=$(PY) bash .ci/wheel_check.sh
 
 export OMP_WAIT_POLICY := PASSIVE
 
@@ -45,7 +55,7 @@ bench-d3rlpy: install
 
 # MLflow, Prefect and a 2-worker Dask cluster on 127.0.0.1 until Ctrl-C (docker/README.md).
 topology: install
-	$(PY) -m flows.servers --root $(DEMO_HOME)/topology
+	$(PY) -m flows.topology --root $(COMBOU_HOME)/topology
 
 clean:
 	rm -rf $(VENV) .combou

@@ -75,7 +75,7 @@ def main() -> None:
     from flows.flows import grid
 
     run_stage(calls["evaluate"], ctx)  # the launches below then find every stage cached
-    from flows.servers import stop_flow_api_server
+    from flows.prefect_api import stop_flow_api_server
 
     def launch() -> float:
         stop_flow_api_server()  # each launch as from a new `combou` process: its own API server start

@@ -2,7 +2,9 @@
 
 Prefect reads its settings when first imported, so they are set here, before anything imports it:
 its home under COMBOU_HOME, no analytics (offline machines), and a generous ephemeral-server startup
-timeout (the first flow on a cold machine takes 15-25 s to start its API server).
+timeout (the first flow on a cold machine takes 15-25 s to start its API server). Only environment
+variables are set: importing the package creates nothing (the Prefect home is made by whatever starts
+the API server, `flows.prefect_api`, once the CLI has checked that COMBOU_HOME can be used).
 """
 
 import os
@@ -13,8 +15,6 @@ from pipeline.store import combou_home
 def configure_environment() -> None:
     home = combou_home()
     os.environ.setdefault("PREFECT_HOME", str(home / "prefect"))
-    # Prefect's ephemeral server cannot create its sqlite file in a missing directory.
-    os.makedirs(os.environ["PREFECT_HOME"], exist_ok=True)
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "300")
     os.environ.setdefault("PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW", "ignore")

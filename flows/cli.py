@@ -1,12 +1,16 @@
-"""`combou`: the command line. Every user error is one line on stderr and exit code 2, before compute."""
+"""`combou`: the command line. Every user error is one line on stderr and exit code 2, before compute.
+
+COMBOU_HOME is checked first, for every command (`check_home`); `--help` and `--version` need no home
+and print before that check. Importing this module creates nothing.
+"""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
 import logging
-import os
 import sys
+import tempfile
 from collections import Counter
 from typing import Optional
 
@@ -14,14 +18,36 @@ from . import configure_environment
 
 configure_environment()
 
+import combou_core  # noqa: E402
 from combou_core.errors import CombouError  # noqa: E402
 from combou_core.variants import VARIANT_GROUPS, VARIANTS, resolve_variants  # noqa: E402
+from pipeline.store import combou_home  # noqa: E402
 
 from . import lifecycle  # noqa: E402
-from .servers import ServerError  # noqa: E402
+from .supervisor import ServerError  # noqa: E402
 
-STAGE_NAMES = ("dataset", "split", "train_dynamics", "train_reward", "label_unlabeled", "train_combo", "train_bc",
-               "evaluate", "render")
+
+class _StageNames:
+    """`pipeline.stages.STAGE_ORDER`, the stages `combou stage` can rerun, read when first needed (for
+    `combou stage`'s parsing or help): that module imports torch, which `combou --help` does not."""
+
+    def _names(self) -> tuple[str, ...]:
+        from pipeline.stages import STAGE_ORDER
+
+        return STAGE_ORDER
+
+    def __iter__(self):
+        return iter(self._names())
+
+    def __contains__(self, name) -> bool:
+        return name in self._names()
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+
+STAGE_NAMES = _StageNames()
+LAST_GRID = "the grid launched last"
 VARIANTS_HELP = (" | ".join(VARIANTS) + " | groups: " +
                  "; ".join(f"{g} = {' '.join(v)}" for g, v in VARIANT_GROUPS.items()))
 
@@ -67,10 +93,14 @@ def _sweep(args, cfg):
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--profile", default="smoke", help="smoke | cpu | study | paper (pipeline/profiles/*.toml)")
-    p.add_argument("--config", action="append", metavar="FILE", help="TOML or YAML file merged over the profile")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override, e.g. combo.cql_weight=1.0")
-    p.add_argument("--runner", default="local", help="local | process | dask | ray")
+    p.add_argument("--profile", default="smoke",
+                   help="smoke (3 epochs x 50 steps: a check that it runs) | cpu | study | paper "
+                        "(pipeline/profiles/*.toml)")
+    p.add_argument("--config", action="append", metavar="FILE",
+                   help="TOML or YAML file merged over the profile (repeatable)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override, e.g. combo.cql_weight=1.0 (repeatable; applied after --config)")
+    p.add_argument("--runner", default="local", help="where stages run: local (threads) | process | dask | ray")
     p.add_argument("--workers", type=int, default=None,
                    help="stages run at once (default: chosen for this machine, flows/parallelism.py)")
     p.add_argument("--address", default=None, help="Dask scheduler / Ray cluster address")
@@ -83,17 +113,23 @@ def _add_dry_run_arg(p: argparse.ArgumentParser) -> None:
                         "and run nothing")
 
 
-def _check_home() -> None:
-    from pipeline.store import combou_home
-
+def check_home() -> None:
+    """CombouError unless COMBOU_HOME can be used: a directory this process can write in, or one it
+    can create in an existing directory. Probed with an unnamed temporary file: nothing is left."""
     home = combou_home()
-    probe = home
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise CombouError(f"COMBOU_HOME {home} is not writable: {probe} is not a directory")
-    if not os.access(probe, os.W_OK):
-        raise CombouError(f"COMBOU_HOME {home} is not writable")
+    fix = "set COMBOU_HOME to a directory you can write (default: ./.combou in the current folder)"
+    if home.exists() and not home.is_dir():
+        raise CombouError(f"COMBOU_HOME {home} is not a directory; {fix}")
+    where = home if home.exists() else home.parent
+    if not where.exists():
+        raise CombouError(f"COMBOU_HOME {home}: its parent {where} does not exist; create it, or {fix}")
+    if not where.is_dir():
+        raise CombouError(f"COMBOU_HOME {home}: {where} is not a directory; {fix}")
+    try:
+        with tempfile.TemporaryFile(dir=where):
+            pass
+    except OSError as e:
+        raise CombouError(f"COMBOU_HOME {home} cannot be written ({where}: {e.strerror}); {fix}") from None
 
 
 def _print_outcome(out) -> int:
@@ -138,7 +174,6 @@ def cmd_grid(args) -> int:
     envs, variants, seeds = _envs(args.envs), _variants(args.variants), _seeds(args.seeds)
     if args.dry_run:
         return _print_dry_run(args.name, dry_run(cfg, envs, variants, seeds, sweep))
-    _check_home()
     out = grid(cfg, envs, variants, seeds, name=args.name, runner=args.runner, workers=args.workers,
                address=args.address, progress=not args.quiet, sweep=sweep)
     return _print_outcome(out)
@@ -150,13 +185,12 @@ def cmd_run(args) -> int:
 
 
 def cmd_stage(args) -> int:
-    from .flows import grid, rerun_stages
+    from .flows import grid, rerun_stages, stage_line
 
     cfg = _config(args)
     envs = _envs([args.env])
     variants = _variants([args.variant] if args.variant else ["all"])
     seeds = _seeds([args.seed])
-    _check_home()
     if not args.force:
         raise CombouError("combou stage reruns a stage: add --force (cached stages are reused by run/grid anyway)")
     if args.downstream:
@@ -164,7 +198,7 @@ def cmd_stage(args) -> int:
                    address=args.address, force_stages=(args.stage_name,), downstream=True, progress=not args.quiet)
         return _print_outcome(out)
     for r in rerun_stages(cfg, envs, variants, seeds, args.stage_name, progress=not args.quiet):
-        print(f"{r['stage']} {r['label']}: {r['how']} at {r['path']}")
+        print(stage_line(r))
     return 0
 
 
@@ -190,15 +224,37 @@ def cmd_report(args) -> int:
 
 def cmd_ui(args) -> int:
     from .mlflow_view import base_url, runs_url
-    from .servers import check_bindable, mlflow_ui
     from .tracking import grid_to_browse, mark_stale_runs
+    from .ui_server import check_bindable, mlflow_ui
 
     check_bindable(args.host, args.port)  # a busy port or bad address: one line, exit 2, no server spew
     mark_stale_runs()  # a launch killed outright left its runs RUNNING: the UI shows them KILLED
     grid = grid_to_browse(args.name)  # an unknown grid fails here (exit 2), before any server starts
     page = runs_url(base_url(args.host, args.port), grid[1] if grid else None)
-    print(f"grid {grid[0]}: {page}" if grid else f"no grid in the store yet; experiments: {page}", flush=True)
-    return mlflow_ui(args.host, args.port, page, open_browser=args.open)
+    line = f"grid {grid[0]}: {page}" if grid else f"no grid in the store yet; experiments: {page}"
+    return mlflow_ui(args.host, args.port, page, open_browser=args.open, ready_line=line)
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """argparse's defaults in --help, but not where there is none to show (None, a flag's False) or
+    where the help already says what the default is."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if d is None or d is False or d is argparse.SUPPRESS or "default" in text or not action.option_strings:
+            return text
+        shown = " ".join(map(str, d)) if isinstance(d, (list, tuple)) else str(d)
+        return f"{text} (default: {shown.replace('%', '%%')})"
+
+
+def _formatted(parser: argparse.ArgumentParser) -> None:
+    """`HelpFormatter` for the parser and every subcommand's parser under it."""
+    parser.formatter_class = HelpFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                _formatted(sub)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -206,22 +262,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     from . import policycli
 
-    p = argparse.ArgumentParser(prog="combou", description="COMBO with unlabeled data: pipeline, grids, reports")
+    p = argparse.ArgumentParser(prog="combou", description="COMBO with unlabeled data: pipeline, grids, reports. "
+                                "State (artifacts, MLflow, Prefect) lives in COMBOU_HOME (default ./.combou).")
+    p.add_argument("--version", action="version", version=f"combou {combou_core.__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="one (env, variant, seed) run")
-    r.add_argument("--env", required=True)
+    r.add_argument("--env", required=True, help="hopper, walker2d or a gymnasium id")
     r.add_argument("--variant", required=True, help=" | ".join(VARIANTS))
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=int, default=0, help="the run's seed")
     r.add_argument("--name", default="combou", help="MLflow experiment (grid name)")
     _add_config_args(r)
     _add_dry_run_arg(r)
     r.set_defaults(func=cmd_run)
 
     g = sub.add_parser("grid", help="a variant x env x seed grid")
-    g.add_argument("--envs", nargs="+", default=["hopper"])
+    g.add_argument("--envs", nargs="+", default=["hopper"], help="envs: hopper, walker2d or gymnasium ids")
     g.add_argument("--variants", nargs="+", default=["all"], help=VARIANTS_HELP)
-    g.add_argument("--seeds", nargs="+", type=int, default=[0])
+    g.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds, one run per seed")
     g.add_argument("--name", default="combou", help="MLflow experiment (grid name)")
     g.add_argument("--sweep", action="append", metavar="KEY=V1,V2,...",
                    help="a config key as one more grid axis, e.g. data.n_labeled=1000,10000,100000 (repeatable: "
@@ -231,14 +289,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.set_defaults(func=cmd_grid)
 
     s = sub.add_parser("stage", help="rerun one stage from cache (and, with --downstream, what depends on it)")
-    s.add_argument("stage_name", choices=STAGE_NAMES, metavar="NAME", help=" | ".join(STAGE_NAMES))
-    s.add_argument("--env", required=True)
+    s.add_argument("stage_name", choices=STAGE_NAMES, metavar="NAME", help="one of: %(choices)s")
+    s.add_argument("--env", required=True, help="hopper, walker2d or a gymnasium id")
     s.add_argument("--variant", default=None,
                    help="a variant or group (default: all, the paper's five); e.g. --variant bc for train_bc")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="the run's seed")
     s.add_argument("--force", action="store_true", help="recompute even though the artifact is cached")
     s.add_argument("--downstream", action="store_true", help="also recompute every stage that reads it")
-    s.add_argument("--name", default="combou")
+    s.add_argument("--name", default="combou", help="MLflow experiment (grid name) of --downstream's runs")
     _add_config_args(s)
     s.set_defaults(func=cmd_stage)
 
@@ -263,15 +321,16 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(func=cmd_report)
 
     ui = sub.add_parser("ui", help="the MLflow UI on the project's tracking store; prints the URL of a grid's runs")
-    ui.add_argument("--name", default=None, help="grid (MLflow experiment) to show (default: the grid launched last)")
+    ui.add_argument("--name", default=None, help=f"grid (MLflow experiment) to show (default: {LAST_GRID})")
     ui.add_argument("--open", action="store_true", help="open the URL in the browser once the server answers")
     ui.add_argument("--host", default="127.0.0.1",
                     help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 serves every interface)")
-    ui.add_argument("--port", type=int, default=5000, help="port to bind (default 5000)")
+    ui.add_argument("--port", type=int, default=5000, help="port to bind")
     ui.set_defaults(func=cmd_ui)
 
-    policycli.register(sub)
+    policycli.register(sub, LAST_GRID)
     datacli.register(sub)
+    _formatted(p)
     return p
 
 
@@ -281,7 +340,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     logging.getLogger("combou").setLevel(logging.INFO)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(argv)  # --help and --version print and exit here, before the home is looked at
     # grid/run/stage: SIGINT and SIGTERM end the launch and every process it started; expert train:
     # they stop it at its next checkpoint (flows/lifecycle.py)
     if args.command in lifecycle.COMMANDS:
@@ -291,6 +350,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     else:
         stops = contextlib.nullcontext()
     try:
+        check_home()  # a home that cannot be used: one line, exit 2, for every command
         with stops as stop:
             args.stop = stop  # a lifecycle.StopRequest for the commands that checkpoint on a signal
             return int(args.func(args) or 0)

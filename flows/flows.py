@@ -23,6 +23,8 @@ from typing import Any, Optional
 from . import configure_environment
 
 configure_environment()
+with contextlib.suppress(OSError):  # Prefect makes its home on import, but not a missing COMBOU_HOME above it
+    os.makedirs(os.environ["PREFECT_HOME"], exist_ok=True)
 
 from prefect import flow, task  # noqa: E402
 from prefect.cache_policies import CacheKeyFnPolicy  # noqa: E402
@@ -35,19 +37,18 @@ from pipeline.remote import mirror_from_env  # noqa: E402
 from pipeline.stages import (POLICY_STAGES, TRAINING_STAGES, CallState, StageCall, StageContext, call_state,  # noqa: E402
                              calls_of, plan_calls, plan_run, policy_call, run_stage, stage_precision)
 from pipeline.sweep import Sweep, SweepPoint  # noqa: E402
-from pipeline.store import ArtifactStore, combou_home  # noqa: E402
+from pipeline.store import MANIFEST, ArtifactStore, combou_home  # noqa: E402
 
 from . import lifecycle  # noqa: E402
 from .locks import ProcessSafeLockManager  # noqa: E402
-from .servers import flow_api_server  # noqa: E402
+from .prefect_api import flow_api_server  # noqa: E402
 from .tracking import EpochLogger, Tracker, mark_stale_runs  # noqa: E402
 
 log = logging.getLogger("combou")
 
 
 def _results_dir(home: str, kind: str = "results") -> Path:
-    """Prefect's result files ("results") and its cache records ("cache"), kept apart: the same key in
-    one directory would make the record overwrite the result."""
+    """Prefect's result files ("results") and cache records ("cache"): one key in one directory clashes."""
     d = Path(home) / f"prefect-{kind}"
     d.mkdir(parents=True, exist_ok=True)
     return d
@@ -91,6 +92,17 @@ def _task_for(call: StageCall, home: str):
         isolation_level="SERIALIZABLE")
     return stage_task.with_options(name=call.stage, task_run_name=f"{call.stage}[{call.label}]",
                                    cache_policy=policy, result_storage=results)
+
+
+def stage_line(res: dict) -> str:
+    """`STAGE LABEL: computed (S s) at PATH`, or `cached (computed WHEN in S s) at PATH` from its manifest."""
+    head = f"{res['stage']} {res['label']}: {res['how']}"
+    if res["how"] != "cached":  # a cached result's own seconds are the original computation's
+        return f"{head} ({res['seconds']:.1f} s) at {res['path']}"
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        m = json.loads((Path(res["path"]) / MANIFEST).read_text())
+        head += f" (computed {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(m['created']))} in {m['seconds']:.1f} s)"
+    return f"{head} at {res['path']}"
 
 
 @dataclass
@@ -182,10 +194,8 @@ def dry_run(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: li
             sweep: Optional[Sweep] = None) -> list[PlannedRun]:
     """What `grid` would do with these arguments, planned as it plans (bad input fails the same way)
     and read from the store without computing, writing or starting anything."""
-    store = ArtifactStore()
+    store, points, out = ArtifactStore(), (sweep or Sweep()).points(cfg), []
     remote = mirror_from_env(store)
-    points = (sweep or Sweep()).points(cfg)
-    out = []
     for (e, v, s, i), calls in _plan_grid(points, envs, variants, seeds, store).items():
         unique = {c.key: c for c in plan_calls(calls)}  # a call reached twice (L's split) is listed once
         out.append(PlannedRun(e, v, s, points[i].suffix, [(c, call_state(c, store, remote)) for c in unique.values()]))
@@ -313,8 +323,8 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
         if state.is_completed():
             res = fut.result()
             how = "cached" if state.name == "Cached" or res["cached"] else "computed"
-            logger.info("%s %s: %s (%.1f s) at %s", c.stage, shown(c), how, res["seconds"], res["path"])
             stages.append({**res, "how": how, "label": shown(c)})
+            logger.info("%s", stage_line(stages[-1]))
         else:
             stages.append({"stage": c.stage, "key": key, "label": shown(c), "how": state.name.lower(),
                            "error": _state_error(state)})
@@ -401,7 +411,6 @@ def stage_flow(calls: list, force_keys: list[str], progress: bool = True, device
                matmul_precision: str = "highest") -> list[dict]:
     """Run the given stage calls (their inputs come from cache), forcing `force_keys`."""
     lifecycle.arm()
-    logger = log  # plain logging: one line per stage, whatever Prefect's own log level
     home = str(combou_home())
     base = {"home": home, "device": device, "threads": threads, "progress": progress, "run_id": None,
             "launcher_pid": os.getpid(), "matmul_precision": matmul_precision}
@@ -411,10 +420,9 @@ def stage_flow(calls: list, force_keys: list[str], progress: bool = True, device
             if c.key not in futures:
                 futures[c.key] = (c, _task_for(c, home).submit(
                     c, {**base, "force": c.key in force_keys}, wait_for=[futures[i.key][1] for _, i in c.inputs]))
-    for key, (c, fut) in futures.items():
+    for key, (c, fut) in futures.items():  # the CLI prints their lines (`stage_line`) once they are all done
         res = fut.result()
         how = "cached" if fut.state.name == "Cached" or res["cached"] else "computed"
-        logger.info("%s %s: %s at %s", c.stage, c.label, how, res["path"])
         out.append({**res, "how": how, "label": c.label})
     return out
 
@@ -431,8 +439,6 @@ def rerun_stages(cfg: PipelineConfig, envs: list[str], variants: list[str], seed
     if targets and stage == "render":
         _require_gl()
     if not targets:
-        from combou_core.errors import CombouError
-
         if stage == "render":
             raise CombouError("stage render is planned only with render.enabled: add --set render.enabled=true")
         raise CombouError(f"stage {stage} is not part of these runs (label_unlabeled runs for b2 and v3 only; "

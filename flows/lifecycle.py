@@ -49,7 +49,7 @@ import threading
 import time
 from typing import Iterator, Optional
 
-from . import reaper
+from . import procs, reaper
 
 COMMANDS = ("grid", "run", "stage")  # the CLI commands that run under `stop_on_signals`
 CHECKPOINTING_COMMANDS = (("expert", "train"),)  # and those under `stop_at_checkpoint`
@@ -79,8 +79,6 @@ def stop_on_signals() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    import psutil  # noqa: F401 - imported now, not in the handler (the main thread may hold an import lock)
-
     before = {s: signal.getsignal(s) for s in SIGNALS}
     _active, _stopping, _hint_line = True, None, _hint()
     watcher = _start_reaper()
@@ -118,12 +116,10 @@ def stop_at_checkpoint() -> Iterator[StopRequest]:
     if threading.current_thread() is not threading.main_thread():
         yield request
         return
-    import psutil  # noqa: F401 - imported now, not in the handler
-
     def on_signal(signum, frame):
         if request.signum is not None:  # a second signal: at once
             try:
-                _kill(_tree(), signal.SIGKILL)
+                procs.kill(_tree(), signal.SIGKILL)
             finally:
                 _exit(exit_code(request.signum))
         request.signum = signum
@@ -142,7 +138,7 @@ def stop_at_checkpoint() -> Iterator[StopRequest]:
         for s, h in before.items():
             signal.signal(s, h if h is not None else signal.SIG_DFL)
         if request:
-            _terminate(_tree(), STOP_GRACE_S)
+            procs.terminate(_tree(), STOP_GRACE_S)
         with _lock:
             _seen.clear()
 
@@ -150,7 +146,7 @@ def stop_at_checkpoint() -> Iterator[StopRequest]:
 def _overdue(signum: int) -> None:
     _write(f"error: not stopped {STOP_TIMEOUT_S:g} s after {signal.Signals(signum).name}: exiting; the previous "
            f"checkpoint stands\n")
-    _terminate(_tree(), 1.0)
+    procs.terminate(_tree(), 1.0)
     _exit(exit_code(signum))
 
 
@@ -162,13 +158,12 @@ def _start_reaper():
     """The launch's reaper (flows/reaper.py), in its own session; its stdin is our pipe to dismiss it.
     The launch's mark goes into the environment first, for every process started from now on; only
     while this is the one thread (as in the CLI, before Prefect or MLflow is imported): a thread that
-    read os.environ meanwhile could fail (issue 14's start-up race)."""
+    read os.environ meanwhile could fail (MLflow's telemetry thread and Prefect's settings raced into a
+    KeyError at start-up: `flows/__init__.py`)."""
     global _reaper_pid, _mark
     import subprocess
 
-    import psutil
-
-    mark = f"{os.getpid()}:{psutil.Process().create_time():.2f}"
+    mark = procs.mark_of()
     if threading.active_count() == 1:
         os.environ[reaper.MARK] = _mark = mark
     try:
@@ -234,7 +229,7 @@ def _on_signal(signum, frame) -> None:
     global _stopping
     if _stopping is not None:  # a second signal while stopping: at once
         try:
-            _kill(_tree(), signal.SIGKILL)
+            procs.kill(_tree(), signal.SIGKILL)
         finally:
             _exit(exit_code(_stopping))
     _stopping = signum
@@ -247,7 +242,7 @@ def _on_signal(signum, frame) -> None:
         worker.start()
         worker.join(STOP_TIMEOUT_S)  # a lock wait: a second signal still runs its handler meanwhile
         if worker.is_alive():
-            _kill(_tree(), signal.SIGKILL)
+            procs.kill(_tree(), signal.SIGKILL)
     finally:
         _exit(exit_code(signum))
 
@@ -272,17 +267,17 @@ def _shutdown() -> None:
     api = _api_server()
     for _ in range(3):  # a pool or a cluster may have started a process while we stopped the others
         api_pids = _pids_of(api)
-        procs = [p for p in _tree() if p.pid not in api_pids]
-        if not procs:
+        mine = [p for p in _tree() if p.pid not in api_pids]
+        if not mine:
             break
-        _terminate(procs, min(STOP_GRACE_S, max(0.5, deadline - time.monotonic())))
+        procs.terminate(mine, min(STOP_GRACE_S, max(0.5, deadline - time.monotonic())))
     _mark_killed()
     if api is not None:
         with contextlib.suppress(Exception):
-            sys.modules[f"{__package__}.servers"].stop_flow_api_server()  # SIGTERM, SIGKILL after 10 s
+            sys.modules[f"{__package__}.prefect_api"].stop_flow_api_server()  # SIGTERM, SIGKILL after 10 s
     left = _tree()
     if left:
-        _terminate(left, 1.0)
+        procs.terminate(left, 1.0)
     _release_pool_semaphores()
 
 
@@ -309,9 +304,10 @@ def _pids_of(api) -> set[int]:
 
 
 def _api_server():
-    """This process's Prefect API server (`flows.servers.FlowAPIServer`), if one runs."""
-    servers = sys.modules.get(f"{__package__}.servers")
-    return getattr(servers, "_PROCESS_SERVER", None) if servers else None
+    """This process's Prefect API server (`flows.prefect_api.FlowAPIServer`), if one runs (looked up,
+    not imported: a launch that started none has not imported Prefect either)."""
+    api = sys.modules.get(f"{__package__}.prefect_api")
+    return getattr(api, "_PROCESS_SERVER", None) if api else None
 
 
 def _release_pool_semaphores() -> None:
@@ -351,49 +347,8 @@ def _tree() -> list:
         for pid, created in reaper.marked(_mark).items():
             _seen.setdefault(pid, created)
     skip = (_resource_tracker_pid(), _reaper_pid)  # both end by themselves once we have exited
-    out = []
-    for pid, created in list(_seen.items()):
-        if pid in skip:
-            continue
-        with contextlib.suppress(psutil.Error):
-            p = psutil.Process(pid)
-            if abs(p.create_time() - created) < 1e-3 and _running(p):
-                out.append(p)
-    return out
-
-
-def _running(p) -> bool:
-    import psutil
-
-    try:
-        return p.is_running() and p.status() != psutil.STATUS_ZOMBIE
-    except psutil.Error:
-        return False
-
-
-def _kill(procs: list, sig: int) -> None:
-    for p in procs:
-        with contextlib.suppress(Exception):
-            p.send_signal(sig)
-
-
-def _terminate(procs: list, grace: float) -> None:
-    """SIGTERM, wait up to `grace` (reaping our own children), SIGKILL what is left, wait a little."""
-    _kill(procs, signal.SIGTERM)
-    for timeout, last in ((grace, False), (5.0, True)):
-        until = time.monotonic() + timeout
-        while True:
-            with contextlib.suppress(ChildProcessError, OSError):
-                while os.waitpid(-1, os.WNOHANG)[0] > 0:  # reap: a zombie child would count as running
-                    pass
-            left = [p for p in procs if _running(p)]
-            if not left or time.monotonic() > until:
-                break
-            time.sleep(0.05)
-        if not left or last:
-            return
-        _kill(left, signal.SIGKILL)
-        procs = left
+    found = (procs.same_process(pid, created) for pid, created in list(_seen.items()) if pid not in skip)
+    return [p for p in found if p is not None]
 
 
 def _mark_killed() -> None:

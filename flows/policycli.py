@@ -40,29 +40,31 @@ class StoredPolicy:
         return f"{short_name(self.env_id)}/{self.variant}/s{self.seed}"
 
 
-def register(subparsers) -> None:
+def register(subparsers, last_grid: str) -> None:
+    """`render` and `evaluate`; without --name they look in `last_grid` (the rule `combou ui` follows)."""
     r = subparsers.add_parser("render", help="an MP4 and a GIF of a stored policy, logged to its MLflow run")
     r.add_argument("run", metavar="RUN_ID|ENV/VARIANT/SEED", help=REF_HELP)
-    r.add_argument("--episodes", type=int, default=1, help="episodes in the video (default 1)")
+    r.add_argument("--episodes", type=int, default=1, help="episodes in the video")
     r.add_argument("--seed", type=int, default=None,
                    help="seed of the first episode (episode i: SEED + i); default the run's final evaluation's")
     r.add_argument("--out", default=None, help="the MP4 to write (the GIF goes beside it); default "
                    "COMBOU_HOME/videos/<run>/policy-seedS-epN.mp4")
-    _lookup_args(r)
+    _lookup_args(r, last_grid)
     r.set_defaults(func=cmd_render)
 
     e = subparsers.add_parser("evaluate", help="evaluate a stored policy again; logged to its run as reeval/*")
     e.add_argument("run", metavar="RUN_ID|ENV/VARIANT/SEED", help=REF_HELP)
-    e.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
+    e.add_argument("--episodes", type=int, default=10, help="episodes")
     e.add_argument("--seed", type=int, default=None,
                    help="seed of the first episode (episode i: SEED + i); default the run's final evaluation's, "
                         "so --episodes run.final_eval_episodes gives the evaluate stage's numbers again")
-    _lookup_args(e)
+    _lookup_args(e, last_grid)
     e.set_defaults(func=cmd_evaluate)
 
 
-def _lookup_args(p) -> None:
-    p.add_argument("--name", default="combou", help="grid name (MLflow experiment) to find ENV/VARIANT/SEED in")
+def _lookup_args(p, last_grid: str) -> None:
+    p.add_argument("--name", default=None,
+                   help=f"grid name (MLflow experiment) to find ENV/VARIANT/SEED in (default: {last_grid})")
     p.add_argument("--profile", default=None, help="only runs of this profile; also the plan to find the "
                    "policy in the artifact store when MLflow has no such run (default smoke)")
     p.add_argument("--config", action="append", metavar="FILE", help="config file of that plan (as for `combou run`)")
@@ -183,7 +185,11 @@ def _find(args, tmp: Path) -> StoredPolicy:
             raise CombouError(f"no MLflow store at {tracking_uri()}, so no run {ref!r}: run a grid first")
         return _from_run(client, _get_run(client, ref), tmp)
     env_id, variant, seed = _parse_triple(ref)
-    run = _newest_run(client, args.name, env_id, variant, seed, args.profile) if client else None
+    if args.name is None and client is not None:
+        from .tracking import last_grid
+
+        args.name = last_grid(client)
+    run = _newest_run(client, args.name, env_id, variant, seed, args.profile) if client and args.name else None
     if run is not None:
         return _from_run(client, run, tmp)
     return _from_store(args, env_id, variant, seed)
@@ -271,7 +277,8 @@ def _from_store(args, env_id: str, variant: str, seed: int) -> StoredPolicy:
     art = store.get(pol.stage, pol.key)
     if art is None:
         env = short_name(env_id)
-        raise CombouError(f"no run {env}/{variant}/{seed} in MLflow experiment {args.name!r} ({tracking_uri()}) and no "
+        where = f"MLflow experiment {args.name!r}" if args.name else "any grid"
+        raise CombouError(f"no run {env}/{variant}/{seed} in {where} ({tracking_uri()}) and no "
                           f"policy for it under profile {profile} in {store.root}: train it with `combou run --env "
                           f"{env} --variant {variant} --seed {seed} --profile {profile}`")
     return StoredPolicy(env_id, variant, seed, art.file("policy.pt"), None)

@@ -16,8 +16,8 @@ to the launch's process group, is the launcher's to handle, and a SIGKILL to the
 reaper to end what runs in other sessions. multiprocessing's resource tracker is left alone: it exits
 by itself once the launcher has, after removing what the pool left in /dev/shm.
 
-Run as a script (`python flows/reaper.py LAUNCHER_PID MARK`), not as part of the package: it imports
-psutil and nothing of the project, so it starts in a fraction of a second.
+Run as a script (`python flows/reaper.py LAUNCHER_PID MARK`): it imports psutil and, of the project,
+only `flows.procs` (psutil alone), so it starts in a fraction of a second.
 """
 
 from __future__ import annotations
@@ -29,20 +29,15 @@ import sys
 
 import psutil
 
+if __name__ == "__main__":  # a script's path starts with flows/ itself, whose flows.py would shadow the package
+    sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+from flows.procs import same_process  # noqa: E402
+
 MARK = "COMBOU_LAUNCH"  # in the environment of every process a launch starts: "pid:create time"
 WATCH_S = 0.5
 SETTLE_S = 1.0
 GRACE_S = 3.0
-
-
-def _same(pid: int, created: float, tolerance: float = 1e-3) -> psutil.Process | None:
-    try:
-        p = psutil.Process(pid)
-        if abs(p.create_time() - created) < tolerance and p.status() != psutil.STATUS_ZOMBIE:
-            return p
-    except psutil.Error:
-        pass
-    return None
 
 
 def _is_resource_tracker(p: psutil.Process) -> bool:
@@ -58,7 +53,7 @@ def watch(pid: int, created: float) -> dict[int, float] | None:
     seen: dict[int, float] = {}
     me, said, open_ = os.getpid(), b"", True
     while True:
-        launcher = _same(pid, created, 0.05)  # the mark rounds the create time to 0.01 s
+        launcher = same_process(pid, created)
         if launcher is not None:
             try:
                 for p in launcher.children(recursive=True):
@@ -108,7 +103,7 @@ def reap(seen: dict[int, float]) -> list[str]:
     processes ended ("pid (command line)"). The pause lets what is exiting anyway go first (a process
     the launcher SIGKILLed just before it exited, a worker that polls its parent), so that only real
     leftovers are named."""
-    procs = [p for p in (_same(pid, c) for pid, c in seen.items()) if p is not None and not _is_resource_tracker(p)]
+    procs = [p for p in (same_process(pid, c) for pid, c in seen.items()) if p is not None and not _is_resource_tracker(p)]
     _, procs = psutil.wait_procs(procs, timeout=SETTLE_S)
     names = {p.pid: _name(p) for p in procs}
     for p in procs:

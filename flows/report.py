@@ -3,15 +3,17 @@
 Reads an experiment's newest finished (or diverged) child run per (env, variant, seed) and writes, to
 COMBOU_HOME/reports/<name>/ (or `--out`), all logged to the grid's parent run:
 
-- `table1.md`: per env and variant, the final score (mean of the last `run.final_window` evaluations),
+- `table1.md`: first the profile and its budget (epochs x steps, network sizes), saying plainly when that
+  budget is too small to compare with the paper; then per env and variant, the final score (mean of the last `run.final_window` evaluations),
   the best evaluation, both as mean ± std over seeds, the interquartile mean of the final scores with
   a 95% stratified-bootstrap interval (rliable), and the paper's Table 1 beside them;
-- `runs.csv`: one row per run (final, best, returns, COMBO wall time, artifact keys, MLflow run id, and
+- `runs.csv`: one row per run (its profile and budget, final, best, returns, COMBO wall time, artifact keys, MLflow run id, and
   the sha256 of its policy and of its L and U files where this machine's artifact store has them: two
   runs with the same keys, made on other machines or by other code, are bit-identical exactly when
   these agree);
 - `evals.csv`: every evaluation of every run (epoch, score, return, q/push_up), the curves' numbers;
-- `curves_<env>.png`: eval/normalized_score against epoch per variant (smoothed, ± std over seeds);
+- `curves_<env>.png`: eval/normalized_score against epoch per variant (smoothed; ± std over seeds where
+  there is more than one seed);
 - `q_<env>.png`: q/push_up per variant against ref/data_return (the labeled data's discounted
   Monte-Carlo return), the check that the critic is neither running away nor collapsing.
 `report.md` is kept as a copy of `table1.md` with the figures linked, for older links; it also shows
@@ -54,17 +56,18 @@ import logging
 import re
 import warnings
 from collections import Counter, defaultdict
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
 
 from combou_core.errors import CombouError
-from combou_core.evaluation import final_and_best
 from combou_core.variants import VARIANTS
 from pipeline.store import ArtifactStore, combou_home
 
+from .records import (ARTIFACT_STAGES, CONTENT_FIELDS, PAPER_GRADIENT_STEPS, RETURN_UNIT, RUNS_CSV_FIELDS, CollapseRule,
+                      RunRecord, budget_of, mean_std, point_label, unit_of)
+from .report_figures import plot_env
 from .report_files import included_records, write_evals
 from .sweep_report import axes_of, check_point, variant_order, write_sweep
 from .sweep_report import points as sweep_points
@@ -82,146 +85,6 @@ PAPER = {
     ("hopper", "cql_uds"): (81.5, None),
 }
 PAPER_NOTES = {("hopper", "cql_uds"): "CQL+UDS, quoted by the paper from Yu et al. 2022 (10k expert + 1M random; no std)"}
-
-RETURN_UNIT = "episode return"
-RUNS_CSV_FIELDS = ("env", "variant", "seed", "final", "best", "final_return", "best_return", "evaluations",
-                   "dropped_after_collapse", "final_window", "combo_seconds", "q_push_up_last",
-                   "ref_data_return", "mlflow_run_id", "artifact_train_combo", "artifact_train_dynamics",
-                   "artifact_train_reward", "artifact_train_bc", "sha256_policy", "sha256_L", "sha256_U",
-                   "cpu", "source", "status", "error")
-CONTENT_FIELDS = ("sha256_policy", "sha256_L", "sha256_U")
-ARTIFACT_STAGES = ("train_combo", "train_dynamics", "train_reward", "train_bc")  # tagged `artifact.<stage>`
-# RunRecord.extra: the runs.csv columns a run carries as they are (the store's, or an included report's)
-EXTRA_FIELDS = ("combo_seconds", *(f"artifact_{s}" for s in ARTIFACT_STAGES), *CONTENT_FIELDS, "cpu")
-
-
-@dataclass(frozen=True)
-class CollapseRule:
-    """The paper's Hopper rule, explicit (see the module docstring). Never applied by default."""
-
-    envs: tuple[str, ...] = ("hopper",)
-    fraction: float = 0.5
-    min_best: float = 20.0
-
-    def __post_init__(self):
-        if not 0 < self.fraction < 1:
-            raise CombouError(f"collapse fraction must be in (0, 1), got {self.fraction}")
-
-    def cut(self, scores: np.ndarray) -> int:
-        """How many leading evaluations to keep (len(scores) when the curve never collapses)."""
-        best = -np.inf
-        for i, s in enumerate(smooth(scores)):
-            best = max(best, s)
-            if best >= self.min_best and s < self.fraction * best:
-                return i
-        return len(scores)
-
-    def describe(self) -> str:
-        return (f"collapse rule applied on {', '.join(self.envs)}: evaluations from the first one whose smoothed "
-                f"score fell below {self.fraction:g} x the run's running best (once that best was >= "
-                f"{self.min_best:g}) are dropped")
-
-
-@dataclass
-class RunRecord:
-    env: str
-    variant: str
-    seed: int
-    run_id: str
-    epochs: np.ndarray
-    scores: np.ndarray
-    returns: np.ndarray
-    final_window: int
-    keep: int = -1
-    """Evaluations kept (all unless the collapse rule cut the curve)."""
-    push_up: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
-    """(epochs, q/push_up) for the Q plot."""
-    ref_return: Optional[float] = None
-    """ref/data_return: L's discounted Monte-Carlo return."""
-    extra: dict = field(default_factory=dict)
-    sweep: dict = field(default_factory=dict)
-    """The run's sweep point as tagged: {'data.n_labeled': '1000'} ({} without a sweep)."""
-    source: str = ""
-    """'' for a run of this MLflow store; the report folder it was read from (`--include`) otherwise."""
-    unit: str = "normalized score"
-    """What `scores` hold: the D4RL normalized score, or RETURN_UNIT for an env without reference returns
-    (`combou_core/envs.py` REF_RETURNS), whose runs log only eval/return."""
-    summary: Optional[dict] = None
-    """An included run without evaluation rows: its runs.csv numbers (final, best, ...), used as they are."""
-    error: str = ""
-    """Why a diverged run stopped ('' for a finished one)."""
-
-    @property
-    def diverged(self) -> bool:
-        return bool(self.error)
-
-    @property
-    def origin_mark(self) -> str:
-        """Table 1's mark of where the run was read: '' from this store, † from an earlier report with its
-        evaluation rows, ‡ from one without them (its numbers alone)."""
-        return "" if not self.source else "‡" if self.summary else "†"
-
-    @property
-    def diverged_at(self) -> str:
-        m = re.search(r"diverged at epoch (\d+)", self.error)
-        return f"diverged at epoch {m.group(1)}" if m else "diverged"
-
-    def __post_init__(self):
-        if self.keep < 0:
-            self.keep = len(self.scores)
-
-    @property
-    def final(self) -> float:
-        if self.summary:
-            return self.summary["final"]
-        return final_and_best(self.scores[: self.keep], self.final_window)[0]
-
-    @property
-    def best(self) -> float:
-        if self.summary:
-            return self.summary["best"]
-        return final_and_best(self.scores[: self.keep], self.final_window)[1]
-
-    def row(self) -> dict:
-        q = self.push_up[1]
-        if self.summary:
-            numbers = dict(self.summary)
-        else:
-            final_r, best_r = final_and_best(self.returns[: self.keep], self.final_window)
-            numbers = {"final": round(self.final, 3), "best": round(self.best, 3), "final_return": round(final_r, 2),
-                       "best_return": round(best_r, 2), "evaluations": len(self.scores),
-                       "dropped_after_collapse": len(self.scores) - self.keep,
-                       "q_push_up_last": round(float(q[-1]), 2) if len(q) else ""}
-        numbers = {k: "" if isinstance(v, float) and v != v else v for k, v in numbers.items()}  # NaN: no evaluation
-        return {"env": self.env, "variant": self.variant, "seed": self.seed, **numbers,
-                "final_window": self.final_window, "mlflow_run_id": self.run_id,
-                "ref_data_return": round(self.ref_return, 2) if self.ref_return is not None else "", **self.extra,
-                "source": self.source or "store", "status": "diverged" if self.error else "finished",
-                "error": self.error, **{f"sweep.{k}": v for k, v in self.sweep.items()}}
-
-    @property
-    def ident(self) -> tuple:
-        return (self.env, self.variant, self.seed, tuple(sorted(self.sweep.items())))
-
-    @property
-    def point(self) -> str:
-        """'data.n_labeled=1000' ('' without a sweep)."""
-        return point_label(self.sweep)
-
-
-def point_label(sweep: dict) -> str:
-    """A sweep point as the report names it: 'data.n_labeled=1000, ...' ('' without a sweep)."""
-    return ", ".join(f"{k}={v}" for k, v in sweep.items())
-
-
-def smooth(y: np.ndarray, weight: float = 0.6) -> np.ndarray:
-    """TensorBoard-style exponential moving average (the paper's curves are smoothed this way)."""
-    out, last = np.empty(len(y), dtype=float), None
-    for i, v in enumerate(y):
-        last = v if last is None else weight * last + (1 - weight) * v
-        out[i] = last
-    return out
-
 
 def iqm_interval(finals: dict[str, list[float]], reps: int = 2000, seed: int = 0) -> dict[str, tuple[float, float, float]]:
     """Interquartile mean of each method's run scores and its 95% stratified-bootstrap interval (rliable)."""
@@ -347,7 +210,8 @@ def records(tr: Tracker, children) -> list[RunRecord]:
         push_up = _history(tr, r.info.run_id, "q/push_up")
         _, ref = _history(tr, r.info.run_id, "ref/data_return")
         window = int(float(r.data.params.get("run.final_window", 10)))
-        extra = {"combo_seconds": round(float(epoch_s.sum() + eval_s.sum()), 1),
+        extra = {"profile": r.data.tags.get("profile", ""), "budget": budget_of(r.data.params)[0],
+                 "combo_seconds": round(float(epoch_s.sum() + eval_s.sum()), 1),
                  **{f"artifact_{s}": r.data.tags.get(f"artifact.{s}", "") for s in ARTIFACT_STAGES},
                  "cpu": r.data.tags.get("cpu", "")}
         policy_stage = "train_bc" if extra["artifact_train_bc"] else "train_combo"
@@ -369,23 +233,18 @@ def _paper_cell(p) -> str:
     return f"{p[0]:.1f} ± {p[1]:.1f}" if p[1] is not None else f"{p[0]:.1f}*"
 
 
-def mean_std(vals: list[float]) -> str:
-    """mean ± std over seeds; one seed's value alone (a std of 0.0 would read as a measured spread)."""
-    if len(vals) == 1:
-        return f"{vals[0]:.1f}"
-    return f"{np.mean(vals):.1f} ± {np.std(vals):.1f}" if vals else "—"
-
-
 def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Optional[CollapseRule],
                    axes: Optional[list] = None) -> str:
     """Table 1: a table per env (per env and sweep point when the grid has sweep `axes`)."""
     envs = sorted({r.env for r in recs})
     windows = sorted({r.final_window for r in recs})
-    lines = [f"# COMBOU report: {name}", "",
+    lines = [f"# COMBOU report: {name}", "", *budget_lines(recs), "",
              f"Experiment `{name}`, newest finished run per (env, variant, seed{', sweep point' if axes else ''}); "
              f"logged to grid run `{parent}`. "
              f"**final** = mean normalized score of a run's last {'/'.join(map(str, windows))} evaluations, "
-             "**best** = its best single evaluation; mean ± std over seeds (population std), "
+             "**best** = its best single evaluation; "
+             + ("mean ± std over seeds (population std); " if _several_seeds(recs) else
+                "one seed per method, so its value alone (no spread over seeds); ") +
              "**IQM** = interquartile mean of the final scores with its 95% stratified-bootstrap interval "
              "(rliable, 2000 resamples; — for a single seed). paper = the paper's Table 1 (final, mean ± std), "
              "or a number it quotes (marked *, with its source below the table). Every run is in `runs.csv`.", "",
@@ -435,76 +294,37 @@ def table_markdown(name: str, parent: str, recs: list[RunRecord], collapse: Opti
     return "\n".join(lines)
 
 
+def _several_seeds(recs: list[RunRecord]) -> bool:
+    return any(n > 1 for n in Counter((r.env, r.variant, r.point) for r in recs).values())
+
+
+def budget_lines(recs: list[RunRecord]) -> list[str]:
+    """The profile and training budget of the runs (the report's first lines), and whether that budget
+    can be compared with the paper's 1000 epochs x 1000 gradient steps."""
+    seen = Counter((r.extra.get("profile") or "not recorded", r.extra.get("budget") or "budget not recorded")
+                   for r in recs)
+    lines = ["Profile " + "; ".join(f"**{p}**: {b}" + (f" ({n} runs)" if len(seen) > 1 else "")
+                                    for (p, b), n in seen.most_common()) + " (`profile`, `budget` in runs.csv)."]
+    steps = [int(e) * int(k) for (_, b) in seen for e, k in re.findall(r"(\d+) epochs x (\d+) steps", b)]
+    if not steps:
+        return lines
+    share = max(steps) / PAPER_GRADIENT_STEPS
+    of_paper = f"{max(steps):,} gradient steps per run, {100 * share:.2g}% of the paper's 1000 epochs x 1000 steps"
+    if share < 0.05:
+        lines += ["", f"**This budget is too small to compare with the paper** ({of_paper}): these scores check that "
+                      "every stage runs, they are not results. For results, train with `--profile study` or `paper`."]
+    elif share < 1:
+        lines += ["", f"A smaller budget than the paper's ({of_paper}): its column is a reference, not a like-for-like "
+                      "comparison."]
+    return lines
+
+
 def _machines_line(recs: list[RunRecord]) -> str:
     """Which CPUs trained the policies: runs pooled from several machines say so, since one key gives
     other numbers on another CPU's kernels (seeds stay comparable, digits do not)."""
     cpus = Counter(r.extra.get("cpu") or "a CPU not recorded (made before runs recorded it)" for r in recs)
     return "Policies trained on: " + "; ".join(f"{n} run{'s' * (n > 1)} on {c}" for c, n in cpus.most_common()) \
         + " (`cpu` in runs.csv)."
-
-
-def _plot(recs: list[RunRecord], env: str, kind: str, path: Path, point_order: tuple[str, ...] = ("",)) -> None:
-    """kind "curves": the smoothed evaluation curve (cut where the collapse rule cut it); kind "q":
-    q/push_up against L's discounted return. In a sweep grid, one line per variant and sweep point
-    (points in `point_order`)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    # one line per variant, or per variant and sweep point in a sweep grid
-    rank = {p: i for i, p in enumerate(point_order)}
-    tops: list[float] = []  # the highest point of each finished run's line
-    groups = sorted({(r.variant, r.point) for r in recs if r.env == env and r.variant in VARIANTS},
-                    key=lambda g: (variant_order(g[0]), rank.get(g[1], len(rank)), g[1]))
-    for v, point in groups:
-        rs = [r for r in recs if r.env == env and r.variant == v and r.point == point]
-        what = f"{v.upper()} {VARIANTS[v].description}" + (f", {point}" if point else "")
-
-        def curve(r):
-            return (r.epochs[: r.keep], smooth(r.scores[: r.keep])) if kind == "curves" else r.push_up
-
-        series = [curve(r) for r in rs if not r.diverged]
-        series = [(x, y) for x, y in series if len(x)]
-        color = None
-        tops += [float(np.max(y)) for _, y in series]
-        if series:
-            n = min(len(x) for x, _ in series)
-            ys = np.stack([y[:n] for _, y in series])
-            mean, std = ys.mean(0), ys.std(0)
-            line, = ax.plot(series[0][0][:n], mean, label=f"{what} (n={len(series)})")
-            ax.fill_between(series[0][0][:n], mean - std, mean + std, alpha=0.2)
-            color = line.get_color()
-        for r in rs:  # a diverged run on its own, to where it stopped
-            x, y = curve(r)
-            if r.diverged and len(x):
-                line, = ax.plot(x, y, ls="--", lw=1, color=color, label=f"{what}, s{r.seed} ({r.diverged_at})")
-                color = line.get_color()
-    if kind == "q" and tops:  # a diverged run's Q (up to max_abs_q) would flatten every other line
-        ref = next((r.ref_return for r in recs if r.env == env and r.ref_return is not None), 0.0)
-        ax.set_ylim(top=1.5 * max(max(tops), ref))
-    if kind == "curves":
-        ax.set_ylabel(unit_of(recs, env))
-        ax.set_title(f"{env}: evaluation during training (smoothed, ± std over seeds)")
-    else:
-        ref = next((r.ref_return for r in recs if r.env == env and r.ref_return is not None), None)
-        if ref is not None:
-            ax.axhline(ref, color="k", ls="--", lw=1, label="ref/data_return (L's discounted MC return)")
-        ax.set_ylabel("q/push_up")
-        ax.set_title(f"{env}: Q at the push-up pairs (± std over seeds)")
-    ax.set_xlabel("epoch")
-    if ax.get_legend_handles_labels()[0]:  # runs without Q history (BC, an old report's) draw none
-        ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def unit_of(recs: list[RunRecord], env: str) -> str:
-    """What the scores of `env`'s runs are (RunRecord.unit): returns where any run has no normalized score."""
-    return RETURN_UNIT if any(r.unit == RETURN_UNIT for r in recs if r.env == env) else RunRecord.unit
 
 
 def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run_id: Optional[str] = None,
@@ -557,7 +377,7 @@ def write_report(name: str = "combou", out_dir: Optional[str] = None, parent_run
     for e in sorted({r.env for r in recs if len(r.scores)}):  # not for an env of included summaries only
         for kind in ("curves", "q"):
             png = out / f"{kind}_{e}.png"
-            _plot(recs, e, kind, png, tuple(sweep_points(recs, axes)) if axes else ("",))
+            plot_env(recs, e, kind, png, tuple(sweep_points(recs, axes)) if axes else ("",))
             pngs.append(png)
     full = md + "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in pngs) + "\n"
     gifs = policy_gifs(tr, recs, out / "videos")

@@ -21,6 +21,8 @@ import numpy as np
 
 from combou_core.errors import CombouError
 
+from .records import EXTRA_FIELDS, RETURN_UNIT, RunRecord, point_label
+
 EVALS_CSV_FIELDS = ("env", "variant", "seed", "sweep", "mlflow_run_id", "epoch", "normalized_score", "return",
                     "q_push_up")
 _NEEDED = ("env", "variant", "seed", "final", "best", "mlflow_run_id")
@@ -29,8 +31,6 @@ _NEEDED = ("env", "variant", "seed", "final", "best", "mlflow_run_id")
 def write_evals(recs: Iterable, path: Path) -> None:
     """Every evaluation of every run (RunRecords), all of it, whatever the collapse rule cut; a run
     scored in returns (no reference returns for its env) has its normalized_score cells blank."""
-    from .report import RETURN_UNIT
-
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=EVALS_CSV_FIELDS)
         w.writeheader()
@@ -73,8 +73,6 @@ def included_records(dirs: Iterable[str], have: set[tuple], at: Optional[dict] =
     without a sweep point are read, as runs of that point, and with `only` ({(env, variant, seed)})
     only those the grid has at other points: a sweep point that is another grid's default, such as the
     main grid's 10k labels in a label-budget sweep, is reused rather than trained again."""
-    from .report import EXTRA_FIELDS, RETURN_UNIT, RunRecord, point_label
-
     out, seen = [], set(have)
     for d in dirs:
         folder = Path(d)

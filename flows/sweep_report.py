@@ -22,6 +22,8 @@ from combou_core.errors import CombouError
 from combou_core.variants import VARIANTS
 from pipeline.sweep import format_value, parse_tag_value
 
+from .records import mean_std, point_label, unit_of
+
 Axes = list[tuple[str, list[str]]]
 """(key, values as tagged) per axis, in the sweep's order."""
 
@@ -74,8 +76,6 @@ def axes_of(recs, definitions: Sequence[Optional[str]]) -> Axes:
 
 def check_point(point: dict, definition: Optional[str], name: str) -> None:
     """An `--include-at` point names the grid's swept keys, so that its runs sit on the grid's axes."""
-    from .report import point_label  # report imports this module at its top
-
     if definition is None:
         return
     keys = sorted(json.loads(definition))
@@ -99,7 +99,6 @@ def _stats(rs) -> tuple[float, float, float, float]:
 def overview_markdown(recs, axes: Axes) -> str:
     """Per env: every sweep point's final score by variant (mean ± std over seeds, seeds in brackets;
     one seed's value alone)."""
-    from .report import mean_std  # report imports this module at its top
     variants = sorted({r.variant for r in recs}, key=variant_order)
     described = "; ".join(f"`{k}` = " + ", ".join(v) for k, v in axes)
     lines = ["## Sweep: final score at every point", "",
@@ -126,8 +125,6 @@ def sweep_figure(recs, env: str, key: str, axes: Axes):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from .report import unit_of  # report imports this module at its top
 
     values = dict(axes)[key]
     others = [k for k, _ in axes if k != key]

@@ -15,7 +15,6 @@ on this host runs any more (a pid that exists with another create time is anothe
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import logging
 import math
 import os
@@ -24,10 +23,12 @@ import time
 from pathlib import Path
 from typing import Any, Iterable, Optional
 
+from filelock import FileLock
+
 from combou_core.errors import CombouError
 from pipeline.store import combou_home
 
-from . import lifecycle, mlflow_view
+from . import lifecycle, mlflow_view, procs
 
 MAX_PARAM_LEN = 500
 log = logging.getLogger("combou")
@@ -53,12 +54,8 @@ def _store_lock(uri: str):
         return
     db = Path(uri.removeprefix("sqlite:///"))
     db.parent.mkdir(parents=True, exist_ok=True)
-    with open(db.parent / ".mlflow-init.lock", "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+    with FileLock(db.parent / ".mlflow-init.lock"):  # an OS lock: dropped if its holder dies
+        yield
 
 
 def _store_missing(uri: str) -> bool:
@@ -76,12 +73,9 @@ def grid_to_browse(name: Optional[str], uri: Optional[str] = None) -> Optional[t
         return None
     client = _client(uri)
     if name is None:
-        exps = client.search_experiments()
-        latest = client.search_runs([e.experiment_id for e in exps], filter_string="tags.`combou.role` = 'grid'",
-                                    order_by=["attributes.start_time DESC"], max_results=1) if exps else []
-        if not latest:
+        name = last_grid(client)
+        if name is None:
             return None
-        name = client.get_experiment(latest[0].info.experiment_id).name
     exp = client.get_experiment_by_name(name)
     if exp is None or exp.lifecycle_stage != "active":
         grids = sorted(e.name for e in client.search_experiments() if e.name != "Default")
@@ -92,32 +86,32 @@ def grid_to_browse(name: Optional[str], uri: Optional[str] = None) -> Optional[t
     return name, tracker.experiment_id
 
 
+def last_grid(client) -> Optional[str]:
+    """The grid launched last: the experiment of the grid run that started last (None without one).
+    `combou ui`, `evaluate` and `render` use it when no --name is given."""
+    exps = client.search_experiments()
+    latest = client.search_runs([e.experiment_id for e in exps], filter_string="tags.`combou.role` = 'grid'",
+                                order_by=["attributes.start_time DESC"], max_results=1) if exps else []
+    return client.get_experiment(latest[0].info.experiment_id).name if latest else None
+
+
 OWNERS_TAG = "combou.owners"
 
 
 def _owner(pid: Optional[int] = None) -> str:
     """`host:pid:create time` of a launch (this process by default): a pid alone may be reused."""
-    import psutil
-
-    p = psutil.Process(pid)
-    return f"{socket.gethostname()}:{p.pid}:{p.create_time():.2f}"
+    return f"{socket.gethostname()}:{procs.mark_of(pid)}"
 
 
 def _owner_alive(owner: str) -> bool:
-    """Whether that launch still runs. An owner on another host, or one we cannot read, counts as
-    alive: only this host's processes can be checked."""
-    import psutil
-
+    """Whether that launch still runs (`flows.procs.same_process`). An owner on another host, or a tag
+    we cannot parse, counts as alive: only this host's processes can be checked."""
     try:
         host, pid, created = owner.rsplit(":", 2)
-        if host != socket.gethostname():
-            return True
-        p = psutil.Process(int(pid))
-        return abs(p.create_time() - float(created)) < 0.05 and p.status() != psutil.STATUS_ZOMBIE
-    except psutil.NoSuchProcess:
-        return False
-    except (ValueError, psutil.Error):
+        pid_n, created_s = int(pid), float(created)
+    except ValueError:
         return True
+    return host != socket.gethostname() or procs.same_process(pid_n, created_s) is not None
 
 
 def _add_owner(owners: str) -> str:

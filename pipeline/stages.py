@@ -23,18 +23,17 @@ matmul precision under `auto`; an explicit `highest` or `bf16` is in the trainin
 
 from __future__ import annotations
 
-import fcntl
 import json
 import logging
 import os
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
 
 import numpy as np
 import torch
+from filelock import FileLock
 
 from combou_core.buffers import TransitionBuffer
 from combou_core.checkpoint import atomic_save, safe_load
@@ -576,16 +575,6 @@ def call_state(call: StageCall, store: ArtifactStore, remote=None) -> CallState:
 
 
 # --- running -------------------------------------------------------------------------------------
-@contextmanager
-def _file_lock(path: Path):
-    with open(path, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)  # blocks while another process computes the same artifact
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
 @dataclass
 class StageResult:
     stage: str
@@ -606,7 +595,8 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
         if art is None:
             raise CombouError(f"{call.stage} {key} is missing from the store {store.root}")
         return StageResult(call.stage, key, str(art.path), True, 0.0, art.metrics)
-    with _file_lock(store.lock_dir() / f"{call.stage}-{key}.lock"):
+    # blocks while another process computes the same artifact; an OS lock, dropped if its holder dies
+    with FileLock(store.lock_dir() / f"{call.stage}-{key}.lock"):
         art = store.get(call.stage, key)
         if art is not None and force:
             store.discard(call.stage, key)

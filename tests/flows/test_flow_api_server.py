@@ -12,7 +12,8 @@ from pathlib import Path
 import psutil
 import pytest
 
-from flows.servers import FlowAPIServer, flow_api_server, pid_alive, stop_flow_api_server
+from flows.prefect_api import FlowAPIServer, flow_api_server, stop_flow_api_server
+from flows.procs import pid_alive
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -56,7 +57,7 @@ def test_an_existing_api_url_is_used_as_is(monkeypatch):
 
 
 def test_a_launch_leaves_no_server_behind(tmp_path):
-    code = ("from flows.servers import flow_api_server; s = flow_api_server(); "
+    code = ("from flows.prefect_api import flow_api_server; s = flow_api_server(); "
             "print(s.proc.pid, flush=True)\nwith s.ready(): pass")
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_HOME")}
     env["COMBOU_HOME"] = str(tmp_path)
@@ -68,7 +69,7 @@ def test_a_launch_leaves_no_server_behind(tmp_path):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux only")
 def test_launch_server_dies_with_a_killed_launcher(tmp_path):
-    code = ("import sys, time; from flows.servers import FlowAPIServer; "
+    code = ("import sys, time; from flows.prefect_api import FlowAPIServer; "
             f"s = FlowAPIServer({str(tmp_path)!r}); print(s.proc.pid, flush=True); time.sleep(600)")
     launcher = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     server_pid = int(launcher.stdout.readline())
@@ -79,7 +80,7 @@ def test_launch_server_dies_with_a_killed_launcher(tmp_path):
 
 
 def test_a_server_that_keeps_exiting_is_respawned_then_reported(tmp_path, monkeypatch):
-    from flows import servers
+    from flows import prefect_api as servers
 
     monkeypatch.setattr(servers.sys, "executable", "/bin/false")  # every spawn exits at once, code 1
     api = FlowAPIServer(tmp_path)

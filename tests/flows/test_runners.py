@@ -16,7 +16,7 @@ import pytest
 
 from combou_core.errors import CombouError
 from flows.runners import GPU_STAGES, dask_runner_class, make_task_runner, needs_gpu
-from flows.servers import ManagedProcess, wait_all
+from flows.supervisor import ManagedProcess, wait_all
 from pipeline.stages import StageCall
 
 GRID = ["grid", "--envs", "hopper", "--variants", "b1", "v1", "--seeds", "0", "--name", "eq", "--quiet",

@@ -16,7 +16,9 @@ import psutil
 import pytest
 import yaml
 
-from flows.servers import ManagedProcess, pid_alive, start_mlflow_server, start_prefect_server, wait_all
+from flows.procs import pid_alive
+from flows.supervisor import ManagedProcess, wait_all
+from flows.topology import start_mlflow_server, start_prefect_server
 
 ROOT = Path(__file__).resolve().parents[2]
 GRID = ["grid", "--envs", "hopper", "--variants", "b1", "v1", "--seeds", "0", "--name", "topo", "--quiet",
