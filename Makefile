@@ -30,9 +30,11 @@ demo: install
 # One test file per worker process (--dist loadfile: a module's fixtures, e.g. the signal chains' shared
 # reference run, are built once), as many workers as cores up to 4. Most of the suite's time is
 # launches (interpreter, Prefect, MLflow start-up) that one process ran one after another.
-# Then the wheel check: the wheel built, installed in a clean venv outside the checkout, and a smoke
-# run from there (.ci/wheel_check.sh).
-test: test-suite wheel-check
+# Beside it, the wheel check: the wheel built, installed in a clean venv outside the checkout, and a
+# smoke run from there (.ci/wheel_check.sh). The two run at once (the check is mostly pip unpacking),
+# each one's output printed as a block when it ends (--output-sync).
+test: install
+	$(MAKE) --no-print-directory -j2 --output-sync=target test-suite wheel-check
 
 test-suite: install
 	OMP_NUM_THREADS=1 $(VENV)/bin/pytest -q --durations=15 -n auto --maxprocesses=4 --dist loadfile

@@ -2,17 +2,22 @@
 # The project installed as a user of a release installs it: a wheel (not the editable checkout) in a
 # clean virtual environment outside the checkout, then a smoke run from there that reads data only the
 # wheel can bring (U from the medium-replay records in pipeline/experts/medium/). `make wheel-check`;
-# `make test` runs it after the suite. PY: the interpreter that builds the wheel (default .venv's).
+# `make test` runs it beside the suite. PY: the interpreter that builds the wheel (default .venv's).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY=${PY:-.venv/bin/python}
+PY=$(realpath -s "${PY:-.venv/bin/python}")
 WORK=$(mktemp -d "${TMPDIR:-/tmp}/combou-wheel-check.XXXXXX")
 trap 'rm -rf "$WORK"' EXIT
 start=$SECONDS
 say() { echo "wheel check [$((SECONDS - start)) s]: $*"; }
 
+# Built from a copy of the files git knows (tracked, or new and not ignored): a build/ folder left in
+# the checkout by an earlier build could otherwise put modules deleted since into the wheel.
+mkdir "$WORK/src"
+git ls-files -z --cached --others --exclude-standard | tar --null --ignore-failed-read -T - -cf - 2>/dev/null \
+    | tar -xf - -C "$WORK/src"
 say "building the wheel (pip wheel --no-deps .) into $WORK/dist"
-"$PY" -m pip wheel -q --no-deps . -w "$WORK/dist"
+(cd "$WORK/src" && "$PY" -m pip wheel -q --no-deps . -w "$WORK/dist")
 WHEEL=$(ls "$WORK"/dist/combou-*.whl)
 say "built $(basename "$WHEEL")"
 

@@ -34,20 +34,21 @@ def register(subparsers) -> None:
 
     g = dsub.add_parser("generate", help="collect a dataset in the env (random or expert policy)")
     g.add_argument("--env", required=True, help="hopper, walker2d or a gymnasium id")
-    g.add_argument("--kind", required=True, choices=("random", "expert", "medium", "medium-replay", "medium-expert"))
+    g.add_argument("--kind", required=True, choices=("random", "expert", "medium", "medium-replay", "medium-expert"),
+                   help="the policy that collects it: %(choices)s")
     g.add_argument("--n", type=_positive_int, default=None,
                    help="transitions (default 1000000; medium-replay: the whole buffer)")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=int, default=0, help="seed of the env and the policy's noise")
     g.add_argument("--expert-dir", type=Path, default=None, help="expert directory (default: shipped experts)")
     g.set_defaults(func=cmd_generate)
 
     i = dsub.add_parser("import", help="import a D4RL HDF5 file or a Minari dataset (path or id)")
     i.add_argument("path", help="file, directory, or Minari id like mujoco/hopper/expert-v0")
-    i.add_argument("--format", required=True, choices=("d4rl", "minari"))
+    i.add_argument("--format", required=True, choices=("d4rl", "minari"), help="the file's format: %(choices)s")
     i.add_argument("--env", default=None, help="target env (required for d4rl; minari defaults to its metadata)")
     i.add_argument("--n", type=_positive_int, default=None, help="keep this many transitions (default all)")
     i.add_argument("--whole-episodes", action="store_true", help="take whole episodes in a seeded random order")
-    i.add_argument("--seed", type=int, default=0)
+    i.add_argument("--seed", type=int, default=0, help="seed of the random order (--n, --whole-episodes)")
     i.set_defaults(func=cmd_import)
 
     ls = dsub.add_parser("list", help="list stored datasets")
@@ -55,15 +56,15 @@ def register(subparsers) -> None:
 
     sh = dsub.add_parser("show", help="summary of a stored dataset")
     sh.add_argument("id", help="dataset id or a unique prefix")
-    sh.add_argument("--json", action="store_true")
+    sh.add_argument("--json", action="store_true", help="the whole summary as JSON")
     sh.set_defaults(func=cmd_show)
 
     ex = subparsers.add_parser("expert", help="expert policies")
     esub = ex.add_subparsers(dest="expert_command", metavar="COMMAND", required=True)
     t = esub.add_parser("train", help="train an expert with online SAC (resumable)")
-    t.add_argument("--env", required=True)
-    t.add_argument("--steps", type=_positive_int, default=1_000_000)
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--env", required=True, help="hopper, walker2d or a gymnasium id")
+    t.add_argument("--steps", type=_positive_int, default=1_000_000, help="environment steps in all")
+    t.add_argument("--seed", type=int, default=0, help="seed of the training run")
     t.add_argument("--out", type=Path, default=None, help="output directory (default: the shipped experts)")
     t.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override the SAC settings, e.g. start_steps=1000 or sac.batch_size=128")
@@ -71,9 +72,9 @@ def register(subparsers) -> None:
                    help="highest | bf16 | auto: the SAC updates' float32 matmuls (combou_core/precision.py)")
     t.set_defaults(func=cmd_expert_train)
     m = esub.add_parser("medium", help="train a medium policy: the expert's SAC stopped near a third of its return")
-    m.add_argument("--env", required=True)
+    m.add_argument("--env", required=True, help="hopper, walker2d or a gymnasium id")
     m.add_argument("--max-steps", type=_positive_int, default=300_000, help="stop here if the target is not reached")
-    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--seed", type=int, default=0, help="seed of the training run")
     m.add_argument("--out", type=Path, default=None, help="output directory (default: the shipped medium policies)")
     m.set_defaults(func=cmd_expert_medium)
 

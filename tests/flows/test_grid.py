@@ -93,6 +93,43 @@ def test_rerun_computes_nothing_and_shares_the_dynamics_model(first_grid, smoke_
            [r.metrics["final/normalized_score"] for r in out.runs]
 
 
+def test_a_cached_stage_line_says_when_its_artifact_was_computed(first_grid, home, caplog):
+    caplog.set_level(logging.INFO, logger="combou")
+    assert main(["run", "--env", "hopper", "--variant", "b1", "--seed", "0", "--name", "t-grid", "--quiet"]) == 0
+    lines = [r.message for r in caplog.records if ": cached" in r.message]
+    assert len(lines) >= 5  # dataset(s), split, models, policy, evaluation: all from the cache
+    for line in lines:
+        path = line.rsplit(" at ", 1)[1]
+        m = json.loads((ArtifactStore(home).root / path / "manifest.json").read_text())
+        when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(m["created"]))
+        assert f": cached (computed {when} in {m['seconds']:.1f} s) at {path}" in line, line
+
+
+def test_a_stage_rerun_says_each_stage_once(first_grid, capsys, caplog):
+    caplog.set_level(logging.INFO, logger="combou")
+    assert main(["stage", "evaluate", "--env", "hopper", "--variant", "b1", "--seed", "0", "--force", "--quiet"]) == 0
+    cap = capsys.readouterr()
+    said = cap.out.splitlines() + cap.err.splitlines() + [r.message for r in caplog.records]
+    lines = [ln for ln in said if ln.startswith("evaluate ")]
+    assert len(lines) == 1 and ": computed (" in lines[0] and lines[0] in cap.out.splitlines(), said
+
+
+def test_the_report_names_its_profile_and_budget_first(first_grid, tmp_path):
+    import csv
+
+    from flows.report import write_report
+
+    md, _ = write_report("t-grid", out_dir=str(tmp_path / "p"))
+    lines = (tmp_path / "p" / "table1.md").read_text().splitlines()
+    budget = "3 epochs x 50 steps, actor 32x32, critic 32x32, models 64x64"  # pipeline/profiles/smoke.toml
+    assert lines[2] == f"Profile **smoke**: {budget} (`profile`, `budget` in runs.csv)."
+    assert lines[4].startswith("**This budget is too small to compare with the paper** (150 gradient steps per run, "
+                               "0.015% of the paper's 1000 epochs x 1000 steps)")
+    assert "one seed per method, so its value alone" in md and "mean ± std over seeds" not in md
+    rows = list(csv.DictReader(open(tmp_path / "p" / "runs.csv")))
+    assert rows and {(r["profile"], r["budget"]) for r in rows} == {("smoke", budget)}
+
+
 def test_changing_cql_weight_reruns_only_combo_and_evaluation(first_grid):
     cfg = load_config("smoke", overrides=("combo.cql_weight=1.0",))
     out = grid(cfg, ["Hopper-v5"], ["b1"], [0], name="t-grid", progress=False)

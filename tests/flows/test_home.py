@@ -142,3 +142,31 @@ def test_grid_help_shows_its_defaults(tmp_path, cwd):
     for shown in ("(default: smoke)", "(default: hopper)", "(default: all)", "(default: 0)", "(default: local)"):
         assert shown in text, (shown, out.stdout)
     assert "seeds, one run per seed" in text and "envs: hopper, walker2d" in text
+
+
+def test_evaluate_render_and_ui_state_one_rule_for_the_default_grid(tmp_path, cwd):
+    for command in ("evaluate", "render", "ui"):
+        out = _combou([command, "--help"], tmp_path / "home", cwd)
+        assert out.returncode == 0 and "(default: the grid launched last)" in " ".join(out.stdout.split()), out.stdout
+
+
+def test_every_option_of_every_command_has_help():
+    import argparse
+
+    from flows.cli import build_parser
+
+    missing, seen = [], 0
+
+    def walk(parser, path):
+        nonlocal seen
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, [*path, name])
+            elif not isinstance(action, argparse._HelpAction):
+                seen += 1
+                if not action.help:
+                    missing.append(f"{' '.join(path)} {'/'.join(action.option_strings) or action.dest}")
+
+    walk(build_parser(), ["combou"])
+    assert seen > 80 and missing == []

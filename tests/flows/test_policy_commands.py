@@ -216,3 +216,19 @@ def test_a_missing_gl_library_names_its_debian_package(run, home, tmp_path):
     assert "\n" not in err and "MUJOCO_GL=osmesa" in err and "apt-get install libosmesa6" in err, err
     assert not out.exists() and not list(tmp_path.iterdir())
     assert _run_state(run["run_id"]) == before
+
+
+def test_evaluate_without_a_name_looks_in_the_grid_launched_last(run, capsys):
+    """`evaluate` and `render` follow `ui`'s rule for the default grid: the grid launched last."""
+    from flows.tracking import grid_to_browse, last_grid
+
+    later = f"{NAME}-later"
+    cfg = load_config("smoke", overrides=("render.enabled=true",))
+    out = grid(cfg, [ENV], ["b1"], [0], name=later, progress=False)  # the same run, cached, in a second grid
+    assert not out.failed, [r.error for r in out.failed]
+    tr = Tracker(later)
+    assert last_grid(tr.client) == later == grid_to_browse(None)[0] and out.runs[0].run_id != run["run_id"]
+    first = len(tr.client.get_metric_history(run["run_id"], "reeval/episodes"))
+    assert main(["evaluate", "hopper/b1/0", "--episodes", "1"]) == 0
+    assert tr.client.get_run(out.runs[0].run_id).data.metrics["reeval/episodes"] == 1.0  # logged to that grid's run
+    assert len(tr.client.get_metric_history(run["run_id"], "reeval/episodes")) == first  # not to the first grid's

@@ -115,3 +115,29 @@ def test_ui_prints_the_grids_url_opens_it_once_served_and_serves_that_experiment
     finally:
         ui.send_signal(signal.SIGTERM)
         assert ui.wait(timeout=60) == 143
+
+
+def test_ui_says_it_waits_prints_the_url_once_served_and_a_ctrl_c_is_a_normal_stop(store, tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    err = tmp_path / "err"
+    with open(err, "w") as errf:
+        ui = subprocess.Popen([sys.executable, "-m", "flows.cli", "ui", "--port", str(port)],
+                              env=child_env(store["home"]), cwd=ROOT, stdout=subprocess.PIPE, stderr=errf, text=True,
+                              start_new_session=True)
+        try:
+            m = URL.match(ui.stdout.readline().strip())
+            assert m and m[1] == "newer", err.read_text()  # no --name: the grid launched last
+            # said once the server answers: it answers now
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=10) as r:
+                assert r.status == 200
+            assert err.read_text().startswith(f"starting the MLflow UI on http://127.0.0.1:{port} ")
+            assert "waiting for it to answer ..." in err.read_text().splitlines()[0]
+        finally:
+            ui.send_signal(signal.SIGINT)  # what Ctrl-C sends
+            code = ui.wait(timeout=60)
+    lines = err.read_text().splitlines()
+    assert code == 0 and lines[-1] == "the MLflow UI stopped (Ctrl-C)", lines[-5:]
+    assert not [ln for ln in lines if ln.startswith("error:")]
+    assert ui.stdout.read() == ""  # stdout held the URL line alone
