@@ -44,7 +44,7 @@ def register(sub) -> None:
                         "resumed run then replays the uninterrupted one exactly")
     e.set_defaults(func=_cmd_export)
     i = sub.add_parser("import", help="put an export's artifacts and checkpoints into COMBOU_HOME's store")
-    i.add_argument("folder", metavar="DIR")
+    i.add_argument("folder", metavar="DIR", help="a folder `combou export` wrote (its export.json lists every file)")
     i.set_defaults(func=_cmd_import)
 
 

@@ -5,16 +5,15 @@ object-store mirror (COMBOU_REMOTE).
 
 from __future__ import annotations
 
-import fcntl
 import os
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 import torch
+from filelock import FileLock
 
 from combou_core.checkpoint import safe_load
 from combou_core.errors import CombouError
@@ -58,16 +57,6 @@ def call_state(call: StageCall, store: ArtifactStore, remote=None) -> CallState:
 
 
 # --- running -------------------------------------------------------------------------------------
-@contextmanager
-def _file_lock(path: Path):
-    with open(path, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)  # blocks while another process computes the same artifact
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
 @dataclass
 class StageResult:
     stage: str
@@ -88,7 +77,7 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
         if art is None:
             raise CombouError(f"{call.stage} {key} is missing from the store {store.root}")
         return StageResult(call.stage, key, str(art.path), True, 0.0, art.metrics)
-    with _file_lock(store.lock_dir() / f"{call.stage}-{key}.lock"):
+    with FileLock(store.lock_dir() / f"{call.stage}-{key}.lock"):  # blocks while another process computes it
         art = store.get(call.stage, key)
         if art is not None and force:
             store.discard(call.stage, key)
