@@ -55,8 +55,8 @@ class TransitionBuffer:
     def gather(self, idx: torch.Tensor) -> Batch:
         return Batch(self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx])
 
-    def sample(self, n: int) -> Batch:
-        return self.gather(self.sample_indices(n))
+    def sample(self, n: int, generator: Optional[torch.Generator] = None) -> Batch:
+        return self.gather(self.sample_indices(n, generator))
 
     def state_dict(self) -> dict:
         # Raw storage plus the write pointer: a restored buffer maps sampled indices to the same

@@ -120,13 +120,14 @@ class ComboTrainer(EpochLoop):
             self._graph = _StepGraph(self._eager_step, self._graph_key, self.agent)
 
     # --- the batch and the conservative term ------------------------------------------------------
-    def sample_batch(self) -> tuple[Batch, dict[str, slice]]:
+    def sample_batch(self, generator: Optional[torch.Generator] = None) -> tuple[Batch, dict[str, slice]]:
         """A critic minibatch assembled source by source, and each source's row slice in it (before the
-        CDS filter, U's slice holds `draws["U"]` rows)."""
+        CDS filter, U's slice holds `draws["U"]` rows). `generator`: where the index draws come from
+        (default: torch's global generator)."""
         parts, slices, start = [], {}, 0
         buffers = {"L": self.data.labeled, "U": self.data.unlabeled, "model": self.model_buffer}
         for src, n in self.draws.items():
-            parts.append(buffers[src].sample(n))  # type: ignore[union-attr]
+            parts.append(buffers[src].sample(n, generator))  # type: ignore[union-attr]
             slices[src] = slice(start, start + n)
             start += n
         return Batch(*(torch.cat(p) for p in zip(*parts))), slices

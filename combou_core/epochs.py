@@ -92,21 +92,29 @@ class EpochLoop:
                 for k, v in self.train_step().items():
                     acc[k] = acc[k] + v if k in acc else v
                 self.step += 1
-            self.epoch += 1
-            metrics = {k: float(v) / cfg.steps_per_epoch for k, v in acc.items()}  # one sync per epoch
-            self._end_epoch(metrics)
-            metrics.update(side)
-            metrics.update(self.reference_metrics)
-            metrics["time/epoch_s"] = time.time() - t0
-            if self.env_id and cfg.eval_episodes and (self.epoch % cfg.eval_every == 0 or self.epoch == cfg.epochs):
-                te = time.time()
-                metrics.update(evaluate(self.policy, self.env_id, cfg.eval_episodes,
-                                        seed=self.seed * 100_000 + self.epoch * 100, refs=self.eval_refs))
-                metrics["time/eval_s"] = time.time() - te
-            metrics["epoch"] = self.epoch
-            self.history.append(metrics)
-            if self.checkpoint and (self.epoch % cfg.checkpoint_every == 0 or self.epoch == cfg.epochs):
-                self._save()
-            if progress:
-                progress(self.epoch, cfg.epochs)
-            yield metrics
+            yield self._close_epoch(acc, side, t0, progress)
+
+    def _close_epoch(self, acc: dict[str, torch.Tensor], side: dict[str, float], t0: float,
+                     progress: Optional[Callable[[int, int], None]] = None) -> dict[str, float]:
+        """The epoch's end, once its steps ran: `acc` holds the step metrics summed over the epoch,
+        `side` what `_before_step` last reported, `t0` the epoch's start. Checks, evaluates, records and
+        checkpoints the epoch and returns its metrics (also called per run by `batched.BatchedCombo`)."""
+        cfg = self.cfg
+        self.epoch += 1
+        metrics = {k: float(v) / cfg.steps_per_epoch for k, v in acc.items()}  # one sync per epoch
+        self._end_epoch(metrics)
+        metrics.update(side)
+        metrics.update(self.reference_metrics)
+        metrics["time/epoch_s"] = time.time() - t0
+        if self.env_id and cfg.eval_episodes and (self.epoch % cfg.eval_every == 0 or self.epoch == cfg.epochs):
+            te = time.time()
+            metrics.update(evaluate(self.policy, self.env_id, cfg.eval_episodes,
+                                    seed=self.seed * 100_000 + self.epoch * 100, refs=self.eval_refs))
+            metrics["time/eval_s"] = time.time() - te
+        metrics["epoch"] = self.epoch
+        self.history.append(metrics)
+        if self.checkpoint and (self.epoch % cfg.checkpoint_every == 0 or self.epoch == cfg.epochs):
+            self._save()
+        if progress:
+            progress(self.epoch, cfg.epochs)
+        return metrics
