@@ -22,10 +22,14 @@ the whole batch; not in the default set).
 
 The last JSON line holds, beside the first precision's figures under the old keys, "cpu": {"model",
 "amx"} and "by_precision": {precision: {"ms_per_step", "floor_ratio", "floor_ms", "matmul_gflops"}}
-for the first config (paper) at the first thread count.
+for the first config (paper) at the first thread count; with `--runs K [K ...]`, "by_runs": {K:
+{"ms_per_step" (the batched step of K seed runs, combou_core/batched.py), "ms_per_run_step" (/ K)}}
+for the cpu config at the first precision (and "by_runs_by_precision" for every precision), timed
+alternating with the solo step in the same worker.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/combo_step.py                  # all configs, 1 and 2 threads
     .venv/bin/python bench/combo_step.py --threads 1 --configs paper --rounds 5 [--clock cpu] [--precisions highest bf16]
+    .venv/bin/python bench/combo_step.py --threads 1 --configs cpu --precisions bf16 highest --runs 1 3 --clock cpu
     .venv/bin/python bench/combo_step.py --ab                              # before/after (legacy step) A/B
     (with bench/.venv-d3rlpy present, the d3rlpy config is also raced against d3rlpy 1.1.1, alternating)
     .venv/bin/python bench/combo_step.py --worker --threads 1 --configs d3rlpy --steps 20 --rounds 1 --no-flops
@@ -218,9 +222,41 @@ def worker(args) -> dict:
             "by_precision": by_precision,
         }
         out["configs"][name] = rec
+    if args.runs and "cpu" in args.configs:
+        out["by_runs"] = by_runs(args)
     out["load_end"] = load_note()
     out["busy_procs_end"] = busy_others()
     return out
+
+
+def by_runs(args) -> dict:
+    """The `cpu` config's step with K seed runs as one batch (combou_core/batched.py), for each K of
+    `--runs`, at each precision: the Ks and precisions alternate round by round in this process, so
+    the ratios are side by side. {precision: {K: {"ms_per_step" (the batched step of K runs),
+    "ms_per_run_step" (that / K), ...}}}."""
+    from benchlib import median
+    import benchlib
+    from combou_core.batched import BatchedCombo
+    from combou_core.precision import matmul_precision
+
+    stacks = {k: BatchedCombo([lambda s=s: build_trainer("cpu", seed=s) for s in range(k)]) for k in args.runs}
+    times = {p: {k: [] for k in args.runs} for p in args.precisions}
+    for p in args.precisions:
+        with matmul_precision(p):
+            for b in stacks.values():
+                for _ in range(args.warmup):
+                    b.train_step()
+    for _ in range(args.rounds):
+        for p in args.precisions:
+            with matmul_precision(p):
+                for k, b in stacks.items():
+                    t0 = benchlib.clock()
+                    for _ in range(args.steps):
+                        b.train_step()
+                    times[p][k].append((benchlib.clock() - t0) / args.steps)
+    return {p: {str(k): {"ms_per_step": 1e3 * median(t), "ms_per_run_step": 1e3 * median(t) / k,
+                         "ms_rounds": [round(1e3 * x, 2) for x in t]} for k, t in by_k.items()}
+            for p, by_k in times.items()}
 
 
 def ab(args) -> dict:
@@ -268,6 +304,8 @@ def main() -> None:
     p.add_argument("--ab", action="store_true", help="alternate the legacy and current step in one process")
     p.add_argument("--d3rlpy-rounds", type=int, default=4,
                    help="alternating rounds against d3rlpy 1.1.1 (needs bench/.venv-d3rlpy; 0 skips)")
+    p.add_argument("--runs", type=int, nargs="+", default=None, metavar="K",
+                   help="also time the cpu config's step with K seed runs as one batch, for each K")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     from benchlib import cpu_info
@@ -284,7 +322,8 @@ def main() -> None:
     for t in args.threads:
         cmd = [sys.executable, __file__, "--worker", "--threads", str(t), "--configs", *args.configs,
                "--steps", str(args.steps), "--rounds", str(args.rounds), "--warmup", str(args.warmup),
-               "--impl", args.impl, "--clock", args.clock, "--precisions", *args.precisions] + (["--no-flops"] if args.no_flops else [])
+               "--impl", args.impl, "--clock", args.clock, "--precisions", *args.precisions] + (["--no-flops"] if args.no_flops else []) \
+            + (["--runs", *map(str, args.runs)] if args.runs else [])
         env = dict(os.environ, OMP_NUM_THREADS=str(t))
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if proc.returncode:
@@ -340,8 +379,21 @@ def main() -> None:
                              "floor_ms": b.get("floor_ms"), "matmul_gflops": b.get("matmul_gflops")}
                          for p, b in top["by_precision"].items()},
     }
+    if "by_runs" in first:
+        summary["by_runs"] = first["by_runs"][args.precisions[0]]
+        summary["by_runs_by_precision"] = first["by_runs"]
+        for prec, by_k in first["by_runs"].items():
+            print(f"cpu config, {args.threads[0]} thr, {prec}, K runs as one batch: " + "; ".join(
+                f"K={k} {r['ms_per_step']:.1f} ms/step, {r['ms_per_run_step']:.2f} ms/run-step" for k, r in by_k.items()))
+        base = first["configs"]["cpu"]["by_precision"].get("highest")
+        if base:
+            for prec, by_k in first["by_runs"].items():
+                for k, r in by_k.items():
+                    print(f"  {prec} K={k} ms/run-step over the solo fp32 step ({base['ms_per_step']:.1f} ms): "
+                          f"{r['ms_per_run_step'] / base['ms_per_step']:.3f}")
     if {"highest", "bf16"} <= set(summary["by_precision"]):
-        summary["bf16_over_highest"] = top["by_precision"]["bf16"]["ms_per_step"] / top["ms_per_step"]
+        summary["bf16_over_highest"] = (top["by_precision"]["bf16"]["ms_per_step"]
+                                        / top["by_precision"]["highest"]["ms_per_step"])
     print(json.dumps(summary))
 
 
