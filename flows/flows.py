@@ -24,12 +24,13 @@ from . import configure_environment
 
 configure_environment()
 
-from prefect import flow, task  # noqa: E402
+from prefect import allow_failure, flow, task  # noqa: E402
 from prefect.cache_policies import CacheKeyFnPolicy  # noqa: E402
 
 from combou_core.envs import short_name  # noqa: E402
 from combou_core.errors import CombouError  # noqa: E402
 from combou_core.variants import VARIANTS, VariantSpec, family  # noqa: E402
+from pipeline.batch import seed_batches  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
 from pipeline.remote import mirror_from_env  # noqa: E402
 from pipeline.stages import (POLICY_STAGES, TRAINING_STAGES, CallState, StageCall, StageContext, call_state,  # noqa: E402
@@ -75,13 +76,43 @@ def stage_task(call: StageCall, settings: dict) -> dict:
                        matmul_precision=settings.get("matmul_precision", "highest"),
                        on_epoch=tracker_logger, progress=settings.get("progress", True))
     try:
-        res = run_stage(call, ctx, force=settings.get("force", False))
+        if settings.get("batch"):
+            res = _run_batch(call, settings, ctx)
+        else:
+            res = run_stage(call, ctx, force=settings.get("force", False))
     finally:
         if tracker_logger:
             tracker_logger.flush()
     out = asdict(res)
     out["metrics"] = {k: v for k, v in out["metrics"].items() if isinstance(v, (int, float, str))}
     return out
+
+
+def _run_batch(call: StageCall, settings: dict, ctx: StageContext):
+    """The seed batch led by `call` (settings["batch"]: the other members' calls, MLflow runs and force
+    flags): each member's epochs go to its own MLflow run. A member that failed in the batch is left
+    to its own task, which resumes it alone from its checkpoint; the leader's failure is raised."""
+    from pipeline.batch import run_seed_batch
+
+    members = [(call, ctx, settings.get("force", False))]
+    loggers = []
+    for m in settings["batch"]:
+        lg = EpochLogger(settings["tracking_uri"], settings["experiment"], m["run_id"]) if m.get("run_id") else None
+        loggers.append(lg)
+        members.append((m["call"], StageContext(ctx.store, ctx.device, ctx.threads, ctx.matmul_precision,
+                                                on_epoch=lg, progress=False), m["force"]))
+    try:
+        results = run_seed_batch([m[0] for m in members], [m[1] for m in members], [m[2] for m in members])
+    finally:
+        for lg in loggers:
+            if lg:
+                lg.flush()
+    for (c, _, _), r in zip(members[1:], results[1:]):
+        if isinstance(r, BaseException):
+            log.warning("%s %s: failed in its seed batch (%s); its own task resumes it alone", c.stage, c.label, r)
+    if isinstance(results[0], BaseException):
+        raise results[0]
+    return results[0]
 
 
 def _task_for(call: StageCall, home: str):
@@ -126,7 +157,7 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     """Plan the grid (raising on any bad input before compute starts), then run the flow. With a
     `sweep`, every (env, variant, seed) runs at each of its points (`cfg` is their base). `workers`
     None and `cfg.run.threads` None are chosen for this machine (flows/parallelism.py)."""
-    from .parallelism import choose_parallelism, grid_width, usable_cores
+    from .parallelism import choose_batch_seeds, choose_parallelism, grid_width, usable_cores
     from .runners import make_task_runner
 
     store = ArtifactStore()
@@ -142,11 +173,15 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     if (workers, cfg.run.threads) != chosen:
         log.info("%d worker(s) x %d thread(s) (flows/parallelism.py; --workers and run.threads set them)", *chosen)
     workers, threads = chosen
+    groups = seed_batches((policy_call(calls) for calls in plans.values()), max(1, len(plans)))
+    batch = choose_batch_seeds(cfg.run.batch_seeds, cfg.run.device, workers, [len(g) for g in groups])
+    if batch > 1 and any(len(g) > 1 for g in groups):
+        log.info("COMBO runs that differ only by seed train in batches of up to %d (run.batch_seeds)", batch)
     f = grid_flow.with_options(task_runner=task_runner, flow_run_name=f"{name}")
     runs = [list(k) for k in plans]
     with _flow_api(lambda: Tracker(name)):  # MLflow's import and store setup while the API boots
         return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress,
-                 sweep_axes=[[k, list(v)] for k, v in sweep.axes], threads=threads)
+                 sweep_axes=[[k, list(v)] for k, v in sweep.axes], threads=threads, batch_seeds=batch)
 
 
 def _plan_grid(points: list[SweepPoint], envs: list[str], variants: list[str], seeds: list[int],
@@ -232,7 +267,7 @@ def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: b
 
 @flow(name="combou-grid", log_prints=True, persist_result=False)
 def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], progress: bool = True,
-              sweep_axes: Optional[list] = None, threads: int = 1) -> GridOutcome:
+              sweep_axes: Optional[list] = None, threads: int = 1, batch_seeds: int = 1) -> GridOutcome:
     lifecycle.arm()  # SIGINT/SIGTERM stop the launch, not Prefect's handler (which waits for the stages)
     t0 = time.time()
     logger = log  # plain logging: one line per stage, whatever Prefect's own log level
@@ -287,16 +322,47 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
             return c.label
         return f"{c.label} [{' | '.join(points[i].suffix for i in sorted(mine))}]"
 
+    # Seed batches (run.batch_seeds): a batch's first member's task trains them all once every
+    # member's inputs are in; the others' tasks follow it and find their artifacts made (or, where a
+    # run failed in the batch, resume it alone).
+    run_of = {}
+    for run, calls in plans.items():
+        run_of.setdefault(policy_call(calls).key, run)
+    followers: dict[str, list[StageCall]] = {}
+    leader_of: dict[str, StageCall] = {}
+    for members in seed_batches((policy_call(calls) for calls in plans.values()), batch_seeds):
+        if len(members) > 1:
+            followers[members[0].key] = members[1:]
+            leader_of.update({m.key: members[0] for m in members[1:]})
+
     futures: dict[str, Any] = {}
     calls_by_key: dict[str, StageCall] = {}
+
+    def submit(c: StageCall, run: tuple) -> None:
+        if c.key in futures:
+            return
+        for _, i in c.inputs:
+            submit(i, run)
+        run = run_of.get(c.key, run)
+        settings = {**base, "force": c.key in force_keys,
+                    "run_id": children[run] if c.stage in POLICY_STAGES else None}
+        wait = [futures[i.key] for _, i in c.inputs]
+        if c.key in followers:
+            for m in followers[c.key]:
+                for _, i in m.inputs:
+                    submit(i, run_of[m.key])
+                    wait.append(futures[i.key])
+            settings["batch"] = [{"call": m, "run_id": children[run_of[m.key]], "force": m.key in force_keys}
+                                 for m in followers[c.key]]
+        elif c.key in leader_of:
+            submit(leader_of[c.key], run_of[leader_of[c.key].key])
+            wait.append(allow_failure(futures[leader_of[c.key].key]))
+        futures[c.key] = _task_for(c, home).submit(c, settings, wait_for=wait)
+        calls_by_key[c.key] = c
+
     for run, calls in plans.items():
         for c in plan_calls(calls):
-            if c.key in futures:
-                continue
-            settings = {**base, "force": c.key in force_keys,
-                        "run_id": children[run] if c.stage in POLICY_STAGES else None}
-            futures[c.key] = _task_for(c, home).submit(c, settings, wait_for=[futures[i.key] for _, i in c.inputs])
-            calls_by_key[c.key] = c
+            submit(c, run)
 
     # Stages are logged as they end, and a run is finished in MLflow (FINISHED with its final metrics,
     # or FAILED) as soon as all its stages have ended, not when the whole grid has.

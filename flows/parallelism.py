@@ -11,12 +11,18 @@ single run still gets 2 workers: its dynamics and reward models train side by si
 The `local` runner keeps 1 worker: its stages are threads of one process, which share the GIL,
 torch's random stream and the matmul precision flag; `process`, `dask` and `ray` get the rule.
 A GPU grid keeps 1 worker (one device), and a remote cluster (`--address`) brings its own workers.
+
+Seed batches (`run.batch_seeds`, `choose_batch_seeds`): COMBO runs that differ only by seed share one
+batched step, which pays the step's fixed cost once for K runs but runs on one worker. On a GPU every
+seed of a group goes in one batch; on CPU the batches are made as small as leaves no more of them than
+there are workers (3 seeds on 2 workers: a batch of 2 and one run alone), so no core is left idle.
 """
 
 from __future__ import annotations
 
+import math
 import os
-from typing import Optional
+from typing import Optional, Sequence
 
 
 def usable_cores() -> int:
@@ -48,3 +54,18 @@ def grid_width(plans: dict) -> int:
     models = {calls[s].key for calls in plans.values() for s in ("train_dynamics", "train_reward") if s in calls}
     runs = {policy_call(calls).key for calls in plans.values()}
     return max(len(models), len(runs), 1)
+
+
+def choose_batch_seeds(batch_seeds: Optional[int], device: str, workers: int, group_sizes: Sequence[int]) -> int:
+    """Runs per seed batch: `batch_seeds` when given; else on a GPU the largest group (the seeds of
+    one env, variant and sweep point), on CPU the smallest size that makes no more batches than
+    `workers` (at most the largest group). `group_sizes`: the runs of each group."""
+    if batch_seeds is not None:
+        return batch_seeds
+    largest = max(group_sizes, default=1)
+    if str(device).startswith("cuda"):
+        return largest
+    for k in range(1, largest + 1):
+        if sum(math.ceil(n / k) for n in group_sizes) <= max(1, workers):
+            return k
+    return largest

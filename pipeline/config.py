@@ -59,8 +59,19 @@ class RunSettings(ConfigBase):
     """Epochs at which the report reads each run (its final and best up to that epoch), beside the end:
     the budget profile's 100, 300, 1000. Not in any key."""
 
+    batch_seeds: Optional[int] = None
+    """COMBO runs of a grid that differ only by seed (one env, variant and sweep point) trained as one
+    batched stage call, up to this many per batch (`combou_core/batched.py`); 1: every run alone.
+    Each run keeps its own artifact, key (the same as when trained alone), checkpoint and MLflow
+    run. null: the grid's choice (`flows/parallelism.py`: on a GPU every seed of a group; on CPU the
+    fewest per batch that leave no more batches than workers). Not in any key."""
+
     def __post_init__(self):
         _positive(self, "final_window", "final_eval_episodes")
+        if self.batch_seeds is not None:
+            _require(isinstance(self.batch_seeds, int) and not isinstance(self.batch_seeds, bool)
+                     and self.batch_seeds >= 1, "RunSettings.batch_seeds",
+                     f"must be an integer >= 1 or null, got {self.batch_seeds!r}")
         _require(all(isinstance(m, int) and not isinstance(m, bool) and m > 0 for m in self.milestones),
                  "RunSettings.milestones", f"must be a list of positive epochs, got {list(self.milestones)!r}")
         if self.threads is not None:

@@ -231,6 +231,14 @@ def compute_label(call, inputs, out, ctx, scratch) -> dict:
 
 
 def compute_combo(call, inputs, out, ctx, scratch) -> dict:
+    trainer = combo_trainer(call, inputs, ctx, scratch)
+    _train(trainer, trainer.cfg.epochs, call, ctx, scratch, "COMBO")
+    return save_combo(trainer, call, out)
+
+
+def combo_trainer(call, inputs, ctx, scratch) -> ComboTrainer:
+    """The call's COMBO trainer, resumed from the scratch directory's checkpoint if there is one (also
+    built per run by a batch of seeds, `pipeline/batch.py`)."""
     c = call.config
     env_id = c["env"]
     spec = env_spec(env_id)
@@ -249,11 +257,14 @@ def compute_combo(call, inputs, out, ctx, scratch) -> dict:
                      action_high=spec.action_high)
     cfg = ComboConfig.from_dict(c["combo"])
     ref = {"ref/data_return": float(discounted_returns(L.rewards, L.terminals, L.timeouts, cfg.sac.gamma).mean())}
-    trainer = ComboTrainer(data, cfg, variant, env_id, seed=c["seed"], device=ctx.device,
-                           checkpoint=scratch / CHECKPOINT, reference_metrics=ref,
-                           cds=CDSConfig.from_dict(c["cds"]) if "cds" in c else None)
-    _train(trainer, cfg.epochs, call, ctx, scratch, "COMBO")
-    _save_policy(trainer.agent.actor, cfg.sac.to_dict(), spec, out)
+    return ComboTrainer(data, cfg, variant, env_id, seed=c["seed"], device=ctx.device,
+                        checkpoint=scratch / CHECKPOINT, reference_metrics=ref,
+                        cds=CDSConfig.from_dict(c["cds"]) if "cds" in c else None)
+
+
+def save_combo(trainer: ComboTrainer, call, out: Path) -> dict:
+    """A trained COMBO run's files (policy, agent, history) and its last epoch's metrics."""
+    _save_policy(trainer.agent.actor, trainer.cfg.sac.to_dict(), env_spec(call.config["env"]), out)
     atomic_save(trainer.agent.state_dict(), out / "agent.pt")
     (out / "history.json").write_text(json.dumps(trainer.history))
     return {k: v for k, v in trainer.history[-1].items()} if trainer.history else {}

@@ -1,0 +1,164 @@
+"""Seed batches: the train_combo calls of a grid that differ only by seed, trained as one batch.
+
+`seed_batches` groups a grid's train_combo calls by everything in their config but the seed (one env,
+variant, sweep point and COMBO config; their inputs differ, as each seed has its own data split and
+models) and cuts each group into batches. `run_seed_batch` computes one batch as `run_stage` computes
+one call: under every member's lock, members already in the store (or the mirror) are found, not
+computed, and each computed member gets its own artifact under its own key, the same key, files and
+manifest fields as when trained alone, and its own checkpoint in its own scratch directory. Members
+resumed at different epochs cannot share a step: each set at one epoch is trained as its own batch
+(a set of one alone). A member whose run diverges is reported as failed; the others go on.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections import defaultdict
+from contextlib import ExitStack
+from typing import Iterable, Optional, Sequence, Union
+
+import torch
+
+from combou_core import precision
+from combou_core.batched import BatchedCombo
+from combou_core.checkpoint import DivergenceError
+from combou_core.errors import CombouError
+
+from .remote import mirror_from_env
+from .stages import (STAGES, StageCall, StageContext, StageResult, _file_lock, _hold, _train,
+                     _versions, call_state, combo_trainer, save_combo, stage_precision)
+
+log = logging.getLogger("combou")
+
+BATCHED_STAGES = ("train_combo",)
+
+
+def seed_group(call: StageCall) -> str:
+    """What members of one seed batch share: the call's stage and config without its seed."""
+    return json.dumps([call.stage, {k: v for k, v in call.config.items() if k != "seed"}], sort_keys=True)
+
+
+def seed_batches(calls: Iterable[StageCall], size: int) -> list[list[StageCall]]:
+    """The distinct train_combo calls among `calls`, grouped by `seed_group` in order of first
+    appearance, each group in seed order and cut into batches of at most `size`."""
+    if size < 1:
+        raise ValueError(f"batch size must be >= 1, got {size}")
+    groups: dict[str, dict[str, StageCall]] = defaultdict(dict)
+    for c in calls:
+        if c.stage in BATCHED_STAGES:
+            groups[seed_group(c)].setdefault(c.key, c)
+    out = []
+    for members in groups.values():
+        ordered = sorted(members.values(), key=lambda c: c.config["seed"])
+        out += [ordered[i:i + size] for i in range(0, len(ordered), size)]
+    return out
+
+
+def run_seed_batch(calls: Sequence[StageCall], ctxs: Sequence[StageContext],
+                   force: Optional[Sequence[bool]] = None) -> list[Union[StageResult, BaseException]]:
+    """Compute (or find) every call of one seed batch; `ctxs[i]` is call i's context (its store is
+    the batch's, its `on_epoch` the run's tracker). Returns per call its StageResult, or the error
+    its run failed with (a `DivergenceError`); any other error is raised."""
+    if not calls or len(calls) != len(ctxs):
+        raise ValueError("run_seed_batch: needs one context per call, and at least one call")
+    groups = {seed_group(c) for c in calls}
+    if len(groups) != 1 or calls[0].stage not in BATCHED_STAGES:
+        raise ValueError(f"run_seed_batch: {[c.label for c in calls]} are not {BATCHED_STAGES} calls differing only by seed")
+    force = list(force or [False] * len(calls))
+    store, t0 = ctxs[0].store, time.time()
+    remote = mirror_from_env(store)
+    results: dict[int, Union[StageResult, BaseException]] = {}
+    with ExitStack() as locks:
+        for c in sorted(calls, key=lambda c: c.key):  # one order for every process: no lock cycles
+            locks.enter_context(_file_lock(store.lock_dir() / f"{c.stage}-{c.key}.lock"))
+        todo = []
+        for i, c in enumerate(calls):
+            art = store.get(c.stage, c.key)
+            if art is not None and force[i]:
+                store.discard(c.stage, c.key)
+                art = None
+            if art is None and remote and not force[i]:
+                art = remote.pull(c.stage, c.key)
+            if art is not None:
+                results[i] = StageResult(c.stage, c.key, str(art.path), True, time.time() - t0, art.metrics)
+            else:
+                todo.append(i)
+        by_epoch: dict[int, list[int]] = defaultdict(list)
+        for i in todo:
+            by_epoch[call_state(calls[i], store).epoch or 0].append(i)
+        for members in by_epoch.values():
+            results.update(_compute(calls, ctxs, members, remote, t0))
+    return [results[i] for i in range(len(calls))]
+
+
+def _compute(calls, ctxs, members: list[int], remote, t0: float) -> dict[int, Union[StageResult, BaseException]]:
+    store = ctxs[0].store
+    torch.set_num_threads(ctxs[0].threads)
+    setup = {}
+    for i in members:
+        c = calls[i]
+        inputs = {}
+        for name, up in c.inputs:
+            a = store.get(up.stage, up.key) or (remote.pull(up.stage, up.key) if remote else None)
+            if a is None:
+                raise CombouError(f"{c.stage} {c.label}: input {name} ({up.stage} {up.key}) is not in the store")
+            inputs[name] = a
+        setup[i] = (inputs, store.scratch_dir(c.stage, c.key))
+    c0 = calls[members[0]]
+    prec = stage_precision(c0.stage, c0.config.get("matmul_precision") or ctxs[members[0]].matmul_precision,
+                           ctxs[members[0]].device)
+
+    def builder(i):
+        def build():
+            # As run_stage: the stage starts from a seed of its own key (the trainer then seeds itself).
+            torch.manual_seed(int(calls[i].key[:15], 16))
+            return combo_trainer(calls[i], setup[i][0], ctxs[i], setup[i][1])
+        return build
+
+    out: dict[int, Union[StageResult, BaseException]] = {}
+    with precision.matmul_precision(prec):
+        if len(members) == 1:
+            (i,) = members
+            trainer = builder(i)()
+            try:
+                _train(trainer, trainer.cfg.epochs, calls[i], ctxs[i], setup[i][1], "COMBO")
+            except DivergenceError as e:
+                return {i: e}
+            trainers = {i: trainer}
+        else:
+            batch = BatchedCombo([builder(i) for i in members])
+            trainers = dict(zip(members, batch.runs))
+            log.info("%s: %d seeds as one batch (%s) from epoch %d", c0.stage, len(members),
+                     ", ".join(calls[i].label for i in members), batch.epoch)
+            for i, tr in trainers.items():  # a resumed run first reports the epochs its checkpoint holds
+                for m in tr.history:
+                    ctxs[i].report(calls[i].stage, m)
+            hold = int(os.environ.get("COMBOU_HOLD_AFTER_EPOCH", "0"))
+            for epoch_metrics in batch.run():
+                for r, m in epoch_metrics.items():
+                    ctxs[members[r]].report(calls[members[r]].stage, m)
+                if hold and batch.epoch == hold:
+                    for i in members:
+                        (setup[i][1] / "held").write_text(str(os.getpid()))
+                    _hold(setup[members[0]][1])
+            for r, e in batch.failed.items():
+                out[members[r]] = e
+                del trainers[members[r]]
+        for i, tr in trainers.items():
+            c = calls[i]
+            manifest = {"version": STAGES[c.stage].version, "config": c.config, "name": c.label,
+                        "inputs": {n: up.key for n, up in c.inputs}, "versions": _versions(),
+                        "matmul_precision": prec, "seed_batch": [calls[j].key for j in members]}
+            with store.writer(c.stage, c.key, manifest) as d:
+                manifest["metrics"] = save_combo(tr, c, d)
+                manifest["seconds"] = time.time() - t0
+            store.clear_scratch(c.stage, c.key)
+            art = store.get(c.stage, c.key)
+            assert art is not None
+            if remote:
+                remote.push(c.stage, c.key)
+            out[i] = StageResult(c.stage, c.key, str(art.path), False, time.time() - t0, manifest["metrics"])
+    return out

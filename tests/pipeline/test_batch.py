@@ -1,0 +1,118 @@
+"""Seed batches over the store (pipeline/batch.py): the train_combo calls that differ only by seed,
+trained as one batch, each written under its own key with its solo run's metrics."""
+
+import json
+import math
+import shutil
+
+import pytest
+
+from combou_core.config import ConfigError
+from combou_core.variants import VARIANTS
+from pipeline.batch import run_seed_batch, seed_batches
+from pipeline.config import load_config
+from pipeline.stages import CHECKPOINT, StageContext, combo_trainer, plan_run, run_plan
+from pipeline.store import ArtifactStore
+
+OVERRIDES = ("combo.epochs=3", "combo.checkpoint_every=1", "combo.steps_per_epoch=20")
+SEEDS = (0, 1, 2)
+
+
+def _calls(home, variant="b1", seeds=SEEDS, overrides=OVERRIDES):
+    store = ArtifactStore(home)
+    cfg = load_config("smoke", overrides=overrides)
+    return store, [plan_run(cfg, "hopper", VARIANTS[variant], s, store) for s in seeds]
+
+
+@pytest.fixture(scope="module")
+def upstream(tmp_path_factory):
+    """A store holding every input of train_combo for seeds 0-2 (data, splits, dynamics, reward)."""
+    home = tmp_path_factory.mktemp("upstream")
+    store, plans = _calls(home)
+    run_plan([p[s] for p in plans for s in ("train_dynamics", "train_reward")], StageContext(store, progress=False))
+    return home
+
+
+@pytest.fixture(scope="module")
+def solo_histories(upstream, tmp_path_factory):
+    home = tmp_path_factory.mktemp("solo")
+    shutil.copytree(upstream, home, dirs_exist_ok=True)
+    store, plans = _calls(home)
+    run_plan([p["train_combo"] for p in plans], StageContext(store, progress=False))
+    return [json.loads(store.get("train_combo", p["train_combo"].key).file("history.json").read_text()) for p in plans]
+
+
+def _close(got, want):
+    assert [m["epoch"] for m in got] == [m["epoch"] for m in want]
+    for g, w in zip(got, want):
+        keys = [k for k in w if not k.startswith("time/")]
+        assert [k for k in g if not k.startswith("time/")] == keys
+        for k in keys:
+            assert math.isclose(g[k], w[k], rel_tol=1e-4, abs_tol=1e-5), (g["epoch"], k, g[k], w[k])
+
+
+def test_batch_seeds_must_be_a_positive_integer():
+    with pytest.raises(ConfigError, match=r"^RunSettings.batch_seeds: must be an integer >= 1 or null, got 0$"):
+        load_config("smoke", overrides=("run.batch_seeds=0",))
+    assert load_config("smoke", overrides=("run.batch_seeds=3",)).run.batch_seeds == 3
+    assert load_config("smoke").run.batch_seeds is None
+
+
+def test_seed_batches_group_the_calls_that_differ_only_by_seed(tmp_path):
+    _, b1 = _calls(tmp_path)
+    _, cql = _calls(tmp_path, "cql", seeds=(1, 0))
+    calls = [c for p in b1 + cql for c in (p["split"], p["train_combo"])] + [b1[0]["train_combo"]]
+    got = [[(c.config["variant"]["name"], c.config["seed"]) for c in b] for b in seed_batches(calls, 2)]
+    assert got == [[("b1", 0), ("b1", 1)], [("b1", 2)], [("cql", 0), ("cql", 1)]]
+    assert [len(b) for b in seed_batches(calls, 3)] == [3, 2]
+    assert [len(b) for b in seed_batches(calls, 1)] == [1, 1, 1, 1, 1]
+    # The key of a batched call is the key of the call trained alone: batching is in no key.
+    _, batched = _calls(tmp_path, overrides=OVERRIDES + ("run.batch_seeds=3",))
+    assert [p["train_combo"].key for p in batched] == [p["train_combo"].key for p in b1]
+
+
+def test_a_seed_batch_writes_each_run_under_its_own_key_with_its_solo_runs_metrics(upstream, solo_histories, tmp_path):
+    home = tmp_path / "batched"
+    shutil.copytree(upstream, home)
+    store, plans = _calls(home)
+    calls = [p["train_combo"] for p in plans]
+    reported = [[] for _ in calls]
+    ctxs = [StageContext(store, progress=False, on_epoch=lambda stage, m, r=r: r.append(m["epoch"])) for r in reported]
+    results = run_seed_batch(calls, ctxs)
+    assert [r.key for r in results] == [c.key for c in calls] and not any(r.cached for r in results)
+    assert reported == [[1, 2, 3]] * 3  # each run's epochs reach its own tracker
+    for c, want in zip(calls, solo_histories):
+        art = store.get("train_combo", c.key)
+        assert {"policy.pt", "agent.pt", "history.json"} <= set(art.manifest["files"])
+        assert art.manifest["seed_batch"] == [x.key for x in calls]
+        _close(json.loads(art.file("history.json").read_text()), want)
+        assert not store.scratch_path("train_combo", c.key).exists()  # scratch cleared, as run_stage does
+    # Run again: every member is found in the store, nothing is trained.
+    again = run_seed_batch(calls, [StageContext(store, progress=False)] * 3)
+    assert all(r.cached for r in again)
+
+
+def test_members_resumed_at_other_epochs_train_apart_and_still_match(upstream, solo_histories, tmp_path):
+    home = tmp_path / "resumed"
+    shutil.copytree(upstream, home)
+    store, plans = _calls(home)
+    calls = [p["train_combo"] for p in plans]
+    # Seed 1 was stopped after its first epoch (its checkpoint in its scratch directory).
+    c1 = calls[1]
+    inputs = {n: store.get(up.stage, up.key) for n, up in c1.inputs}
+    import torch
+
+    torch.manual_seed(int(c1.key[:15], 16))
+    tr = combo_trainer(c1, inputs, StageContext(store, progress=False), store.scratch_dir(c1.stage, c1.key))
+    for m in tr.run():
+        break
+    assert (store.scratch_path(c1.stage, c1.key) / CHECKPOINT).exists()
+    reported = [[] for _ in calls]
+    ctxs = [StageContext(store, progress=False, on_epoch=lambda stage, m, r=r: r.append(m["epoch"])) for r in reported]
+    results = run_seed_batch(calls, ctxs)
+    assert [r.cached for r in results] == [False] * 3
+    assert store.get("train_combo", calls[0].key).manifest["seed_batch"] == [calls[0].key, calls[2].key]
+    assert store.get("train_combo", c1.key).manifest["seed_batch"] == [c1.key]
+    assert reported[1] == [1, 2, 3]  # the resumed run reports the epoch its checkpoint holds, then the rest
+    for c, want in zip(calls, solo_histories):
+        _close(json.loads(store.get("train_combo", c.key).file("history.json").read_text()), want)
