@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from combou_core.variants import VARIANTS
-from flows.parallelism import choose_parallelism, grid_width, usable_cores
+from flows.parallelism import choose_batch_seeds, choose_parallelism, grid_width, usable_cores
 from pipeline.config import load_config
 from pipeline.stages import plan_run
 from pipeline.store import ArtifactStore
@@ -50,3 +50,21 @@ def test_grid_width_counts_models_and_runs(tmp_path):
 
 def test_usable_cores_is_positive():
     assert usable_cores() >= 1
+
+
+@pytest.mark.parametrize("groups, workers, expected", [
+    ([3], 2, 2),            # 3 seeds on 2 cores: a batch of 2 and a run alone
+    ([3], 1, 3),            # one worker: all three at once
+    ([3], 4, 1),            # a core per run: nothing gained by batching
+    ([3, 3, 3, 3], 2, 3),   # more groups than workers: whole groups
+    ([2, 5], 3, 3),         # 2 + 5 in batches of 3: 1 + 2 batches
+    ([], 2, 1),
+])
+def test_the_grids_seed_batches_leave_no_more_batches_than_workers(groups, workers, expected):
+    assert choose_batch_seeds(None, "cpu", workers, groups) == expected
+
+
+def test_a_gpu_batches_every_seed_of_a_group_and_a_given_size_is_kept():
+    assert choose_batch_seeds(None, "cuda", 1, [3, 5]) == 5
+    assert choose_batch_seeds(1, "cuda", 1, [3, 5]) == 1
+    assert choose_batch_seeds(4, "cpu", 8, [3]) == 4
