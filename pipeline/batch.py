@@ -36,19 +36,27 @@ log = logging.getLogger("combou")
 BATCHED_STAGES = ("train_combo",)
 
 
+def batchable(call: StageCall) -> bool:
+    """Whether a call can train in a seed batch: a train_combo call whose variant does not filter U
+    (CDS) and that does not capture CUDA graphs (`BatchedCombo` implements neither)."""
+    c = call.config
+    return (call.stage in BATCHED_STAGES and c["variant"].get("u_filter", "all") != "cds"
+            and not c["combo"].get("cuda_graphs", False))
+
+
 def seed_group(call: StageCall) -> str:
     """What members of one seed batch share: the call's stage and config without its seed."""
     return json.dumps([call.stage, {k: v for k, v in call.config.items() if k != "seed"}], sort_keys=True)
 
 
 def seed_batches(calls: Iterable[StageCall], size: int) -> list[list[StageCall]]:
-    """The distinct train_combo calls among `calls`, grouped by `seed_group` in order of first
+    """The distinct `batchable` calls among `calls`, grouped by `seed_group` in order of first
     appearance, each group in seed order and cut into batches of at most `size`."""
     if size < 1:
         raise ValueError(f"batch size must be >= 1, got {size}")
     groups: dict[str, dict[str, StageCall]] = defaultdict(dict)
     for c in calls:
-        if c.stage in BATCHED_STAGES:
+        if batchable(c):
             groups[seed_group(c)].setdefault(c.key, c)
     out = []
     for members in groups.values():
@@ -65,7 +73,7 @@ def run_seed_batch(calls: Sequence[StageCall], ctxs: Sequence[StageContext],
     if not calls or len(calls) != len(ctxs):
         raise ValueError("run_seed_batch: needs one context per call, and at least one call")
     groups = {seed_group(c) for c in calls}
-    if len(groups) != 1 or calls[0].stage not in BATCHED_STAGES:
+    if len(groups) != 1 or not batchable(calls[0]):
         raise ValueError(f"run_seed_batch: {[c.label for c in calls]} are not {BATCHED_STAGES} calls differing only by seed")
     force = list(force or [False] * len(calls))
     store, t0 = ctxs[0].store, time.time()

@@ -66,6 +66,10 @@ def test_seed_batches_group_the_calls_that_differ_only_by_seed(tmp_path):
     assert got == [[("b1", 0), ("b1", 1)], [("b1", 2)], [("cql", 0), ("cql", 1)]]
     assert [len(b) for b in seed_batches(calls, 3)] == [3, 2]
     assert [len(b) for b in seed_batches(calls, 1)] == [1, 1, 1, 1, 1]
+    # CDS variants and BC are not batched (the batched step implements neither).
+    _, cds = _calls(tmp_path, "cds_uds")
+    _, bc = _calls(tmp_path, "bc")
+    assert seed_batches([p["train_combo"] for p in cds] + [p["train_bc"] for p in bc], 3) == []
     # The key of a batched call is the key of the call trained alone: batching is in no key.
     _, batched = _calls(tmp_path, overrides=OVERRIDES + ("run.batch_seeds=3",))
     assert [p["train_combo"].key for p in batched] == [p["train_combo"].key for p in b1]
