@@ -79,6 +79,22 @@ def test_each_run_of_a_batch_of_three_follows_its_solo_run(pendulum_combo_data, 
     assert hist[0][0]["loss/critic"] != hist[1][0]["loss/critic"] != hist[2][0]["loss/critic"]
 
 
+def test_under_bf16_products_each_run_still_follows_its_solo_run(pendulum_combo_data):
+    from combou_core.precision import bf16_kernels, current, matmul_precision
+
+    if not bf16_kernels():
+        pytest.skip("no bf16 GEMM kernels on this CPU: bf16 would run fp32")
+    cfg = tiny_combo_config(epochs=4, steps_per_epoch=5, eval_episodes=0)
+    with matmul_precision("bf16"):
+        assert current() == "bf16"
+        b = batch(pendulum_combo_data, cfg)
+        hist = run_batch(b)
+        for i, seed in enumerate(SEEDS):
+            alone = solo(pendulum_combo_data, cfg, seed)
+            assert_close_histories(hist[i], list(alone.run()))
+            assert_close_agents(b.runs[i].agent, alone.agent)
+
+
 def test_a_run_of_a_batch_resumes_alone_and_solo_runs_resume_as_a_batch(pendulum_combo_data, tmp_path):
     data = pendulum_combo_data
     cfg = tiny_combo_config(epochs=4, steps_per_epoch=5, eval_episodes=0, checkpoint_every=1)
