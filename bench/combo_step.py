@@ -23,9 +23,10 @@ the whole batch; not in the default set).
 The last JSON line holds, beside the first precision's figures under the old keys, "cpu": {"model",
 "amx"} and "by_precision": {precision: {"ms_per_step", "floor_ratio", "floor_ms", "matmul_gflops"}}
 for the first config (paper) at the first thread count; with `--runs K [K ...]`, "by_runs": {K:
-{"ms_per_step" (the batched step of K seed runs, combou_core/batched.py), "ms_per_run_step" (/ K)}}
-for the cpu config at the first precision (and "by_runs_by_precision" for every precision), timed
-alternating with the solo step in the same worker.
+{"ms_per_step" (the batched step of K seed runs, combou_core/batched.py), "ms_per_run_step" (/ K),
+"per_run_over_solo[_fp32]" (paired per round with the solo step)}, "solo": {...}} for the cpu config at
+the first precision (and "by_runs_by_precision" for every precision), timed alternating with the solo
+step in the same worker.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/combo_step.py                  # all configs, 1 and 2 threads
     .venv/bin/python bench/combo_step.py --threads 1 --configs paper --rounds 5 [--clock cpu] [--precisions highest bf16]
@@ -231,32 +232,48 @@ def worker(args) -> dict:
 
 def by_runs(args) -> dict:
     """The `cpu` config's step with K seed runs as one batch (combou_core/batched.py), for each K of
-    `--runs`, at each precision: the Ks and precisions alternate round by round in this process, so
-    the ratios are side by side. {precision: {K: {"ms_per_step" (the batched step of K runs),
-    "ms_per_run_step" (that / K), ...}}}."""
+    `--runs`, at each precision, with the solo step (ComboTrainer.train_step) in the same rounds: the
+    Ks, the solo step and the precisions alternate round by round in this process, and each round's
+    batched figure is divided by the same round's solo figures (paired ratios, so a load that changes
+    between rounds moves both). {precision: {K: {"ms_per_step" (the batched step of K runs),
+    "ms_per_run_step" (that / K), "per_run_over_solo" (ms_per_run_step / the solo step at this
+    precision), "per_run_over_solo_fp32" (/ the solo step in fp32, where fp32 is timed), ...}}}."""
     from benchlib import median
     import benchlib
     from combou_core.batched import BatchedCombo
     from combou_core.precision import matmul_precision
 
-    stacks = {k: BatchedCombo([lambda s=s: build_trainer("cpu", seed=s) for s in range(k)]) for k in args.runs}
-    times = {p: {k: [] for k in args.runs} for p in args.precisions}
+    solo = build_trainer("cpu")
+    steps = {"solo": solo.train_step}
+    for k in args.runs:
+        steps[k] = BatchedCombo([lambda s=s: build_trainer("cpu", seed=s) for s in range(k)]).train_step
+    times = {p: {k: [] for k in steps} for p in args.precisions}
     for p in args.precisions:
         with matmul_precision(p):
-            for b in stacks.values():
+            for f in steps.values():
                 for _ in range(args.warmup):
-                    b.train_step()
+                    f()
     for _ in range(args.rounds):
         for p in args.precisions:
             with matmul_precision(p):
-                for k, b in stacks.items():
+                for k, f in steps.items():
                     t0 = benchlib.clock()
                     for _ in range(args.steps):
-                        b.train_step()
+                        f()
                     times[p][k].append((benchlib.clock() - t0) / args.steps)
-    return {p: {str(k): {"ms_per_step": 1e3 * median(t), "ms_per_run_step": 1e3 * median(t) / k,
-                         "ms_rounds": [round(1e3 * x, 2) for x in t]} for k, t in by_k.items()}
-            for p, by_k in times.items()}
+    out = {}
+    for p, by_k in times.items():
+        out[p] = {"solo": {"ms_per_step": 1e3 * median(by_k["solo"]),
+                           "ms_rounds": [round(1e3 * x, 2) for x in by_k["solo"]]}}
+        for k in args.runs:
+            t = by_k[k]
+            rec = {"ms_per_step": 1e3 * median(t), "ms_per_run_step": 1e3 * median(t) / k,
+                   "ms_rounds": [round(1e3 * x, 2) for x in t],
+                   "per_run_over_solo": median([x / k / y for x, y in zip(t, by_k["solo"])])}
+            if "highest" in times:
+                rec["per_run_over_solo_fp32"] = median([x / k / y for x, y in zip(t, times["highest"]["solo"])])
+            out[p][str(k)] = rec
+    return out
 
 
 def ab(args) -> dict:
@@ -383,14 +400,12 @@ def main() -> None:
         summary["by_runs"] = first["by_runs"][args.precisions[0]]
         summary["by_runs_by_precision"] = first["by_runs"]
         for prec, by_k in first["by_runs"].items():
-            print(f"cpu config, {args.threads[0]} thr, {prec}, K runs as one batch: " + "; ".join(
-                f"K={k} {r['ms_per_step']:.1f} ms/step, {r['ms_per_run_step']:.2f} ms/run-step" for k, r in by_k.items()))
-        base = first["configs"]["cpu"]["by_precision"].get("highest")
-        if base:
-            for prec, by_k in first["by_runs"].items():
-                for k, r in by_k.items():
-                    print(f"  {prec} K={k} ms/run-step over the solo fp32 step ({base['ms_per_step']:.1f} ms): "
-                          f"{r['ms_per_run_step'] / base['ms_per_step']:.3f}")
+            print(f"cpu config, {args.threads[0]} thr, {prec}, solo step {by_k['solo']['ms_per_step']:.1f} ms; "
+                  "K runs as one batch: " + "; ".join(
+                      f"K={k} {r['ms_per_step']:.1f} ms/step, {r['ms_per_run_step']:.2f} ms/run-step "
+                      f"({r['per_run_over_solo']:.3f}x the solo step"
+                      + (f", {r['per_run_over_solo_fp32']:.3f}x the fp32 solo step" if "per_run_over_solo_fp32" in r else "")
+                      + ")" for k, r in by_k.items() if k != "solo"))
     if {"highest", "bf16"} <= set(summary["by_precision"]):
         summary["bf16_over_highest"] = (top["by_precision"]["bf16"]["ms_per_step"]
                                         / top["by_precision"]["highest"]["ms_per_step"])
