@@ -79,6 +79,22 @@ def test_each_run_of_a_batch_of_three_follows_its_solo_run(pendulum_combo_data, 
     assert hist[0][0]["loss/critic"] != hist[1][0]["loss/critic"] != hist[2][0]["loss/critic"]
 
 
+@pytest.mark.parametrize("change", [
+    {"conservative_form": "triplets"}, {"push_down_states": "variant"}, {"temperature": 0.5, "cql_weight": 1.0},
+    {"sac": {"deterministic_backup": False, "auto_alpha": False}}, {"sac": {"num_critics": 3}},
+    {"actor_lr_cosine": False},
+], ids=lambda c: ",".join(f"{k}" if not isinstance(v, dict) else ",".join(v) for k, v in c.items()))
+def test_every_branch_of_the_step_follows_the_solo_run(pendulum_combo_data, change):
+    cfg = tiny_combo_config(epochs=2, steps_per_epoch=6, eval_episodes=0)
+    change = dict(change)
+    sac = change.pop("sac", None)
+    cfg = cfg.replace(**change, **({"sac": cfg.sac.replace(**sac)} if sac else {}))
+    hist = run_batch(batch(pendulum_combo_data, cfg, seeds=(3, 4)))
+    for i, seed in enumerate((3, 4)):
+        alone = solo(pendulum_combo_data, cfg, seed)
+        assert_close_histories(hist[i], list(alone.run()))
+
+
 def test_under_bf16_products_each_run_still_follows_its_solo_run(pendulum_combo_data):
     from combou_core.precision import bf16_kernels, current, matmul_precision
 
