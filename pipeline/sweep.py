@@ -26,7 +26,7 @@ from combou_core.config import ConfigBase, ConfigError
 
 from .config import PipelineConfig, _build, _read_file, parse_value, set_for_every_env
 
-NOT_IN_KEYS = ("run.device", "run.threads")
+NOT_IN_KEYS = ("run.device", "run.threads", "run.batch_seeds")
 """Settings that change speed, not the experiment: in no artifact key, so their points would be the same runs."""
 
 
