@@ -173,7 +173,7 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     if (workers, cfg.run.threads) != chosen:
         log.info("%d worker(s) x %d thread(s) (flows/parallelism.py; --workers and run.threads set them)", *chosen)
     workers, threads = chosen
-    groups = seed_batches((policy_call(calls) for calls in plans.values()), max(1, len(plans)))
+    groups = seed_batches(_seed_batchable(plans), max(1, len(plans)))
     batch = choose_batch_seeds(cfg.run.batch_seeds, cfg.run.device, workers, [len(g) for g in groups])
     if batch > 1 and any(len(g) > 1 for g in groups):
         log.info("COMBO runs that differ only by seed train in batches of up to %d (run.batch_seeds)", batch)
@@ -182,6 +182,11 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     with _flow_api(lambda: Tracker(name)):  # MLflow's import and store setup while the API boots
         return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress,
                  sweep_axes=[[k, list(v)] for k, v in sweep.axes], threads=threads, batch_seeds=batch)
+
+
+def _seed_batchable(plans: dict):
+    """Each run's policy call with its (env, variant, sweep point): the runs that may share a seed batch."""
+    return (((env, variant, point), policy_call(calls)) for (env, variant, _, point), calls in plans.items())
 
 
 def _plan_grid(points: list[SweepPoint], envs: list[str], variants: list[str], seeds: list[int],
@@ -330,7 +335,7 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
         run_of.setdefault(policy_call(calls).key, run)
     followers: dict[str, list[StageCall]] = {}
     leader_of: dict[str, StageCall] = {}
-    for members in seed_batches((policy_call(calls) for calls in plans.values()), batch_seeds):
+    for members in seed_batches(_seed_batchable(plans), batch_seeds):
         if len(members) > 1:
             followers[members[0].key] = members[1:]
             leader_of.update({m.key: members[0] for m in members[1:]})

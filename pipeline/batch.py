@@ -1,13 +1,14 @@
 """Seed batches: the train_combo calls of a grid that differ only by seed, trained as one batch.
 
-`seed_batches` groups a grid's train_combo calls by everything in their config but the seed (one env,
-variant, sweep point and COMBO config; their inputs differ, as each seed has its own data split and
-models) and cuts each group into batches. `run_seed_batch` computes one batch as `run_stage` computes
-one call: under every member's lock, members already in the store (or the mirror) are found, not
-computed, and each computed member gets its own artifact under its own key, the same key, files and
-manifest fields as when trained alone, and its own checkpoint in its own scratch directory. Members
-resumed at different epochs cannot share a step: each set at one epoch is trained as its own batch
-(a set of one alone). A member whose run diverges is reported as failed; the others go on.
+`seed_batches` groups a grid's train_combo calls by the grid's (env, variant, sweep point) and by
+everything in their config but the seed (their inputs differ, as each seed has its own models) and
+cuts each group into batches of distinct seeds. `run_seed_batch` computes one batch as `run_stage`
+computes one call: under every member's lock, members already in the store (or the mirror) are
+found, not computed, and each computed member gets its own artifact under its own key, with the
+files and manifest fields it gets when trained alone (and `seed_batch`, the keys trained together),
+and its own checkpoint in its own scratch directory. Members resumed at different epochs cannot
+share a step: each set at one epoch is trained as its own batch (a set of one alone). A member whose
+run diverges is reported as failed; the others go on.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import os
 import time
 from collections import defaultdict
 from contextlib import ExitStack
-from typing import Iterable, Optional, Sequence, Union
+from typing import Hashable, Iterable, Optional, Sequence, Union
 
 import torch
 
@@ -49,19 +50,31 @@ def seed_group(call: StageCall) -> str:
     return json.dumps([call.stage, {k: v for k, v in call.config.items() if k != "seed"}], sort_keys=True)
 
 
-def seed_batches(calls: Iterable[StageCall], size: int) -> list[list[StageCall]]:
-    """The distinct `batchable` calls among `calls`, grouped by `seed_group` in order of first
-    appearance, each group in seed order and cut into batches of at most `size`."""
+def seed_batches(calls: Iterable[tuple[Hashable, StageCall]], size: int) -> list[list[StageCall]]:
+    """The distinct `batchable` calls among `calls`, each given with the caller's group (the grid's
+    (env, variant, sweep point)), grouped by that and by `seed_group` in order of first appearance
+    (a call that serves several groups goes with the first), each group in seed order and cut into
+    batches of at most `size`. Calls of one seed in a group (the same config, other inputs) go to
+    different batches."""
     if size < 1:
         raise ValueError(f"batch size must be >= 1, got {size}")
-    groups: dict[str, dict[str, StageCall]] = defaultdict(dict)
-    for c in calls:
-        if batchable(c):
-            groups[seed_group(c)].setdefault(c.key, c)
+    groups: dict[tuple, list[StageCall]] = defaultdict(list)
+    seen: set[str] = set()
+    for where, c in calls:
+        if batchable(c) and c.key not in seen:
+            seen.add(c.key)
+            groups[(where, seed_group(c))].append(c)
     out = []
     for members in groups.values():
-        ordered = sorted(members.values(), key=lambda c: c.config["seed"])
-        out += [ordered[i:i + size] for i in range(0, len(ordered), size)]
+        members.sort(key=lambda c: c.config["seed"])
+        batches: list[list[StageCall]] = []
+        for c in members:  # the first batch with room and without this seed
+            b = next((b for b in batches if len(b) < size and all(x.config["seed"] != c.config["seed"] for x in b)), None)
+            if b is None:
+                batches.append([c])
+            else:
+                b.append(c)
+        out += batches
     return out
 
 

@@ -65,3 +65,26 @@ def test_a_seed_batch_grid_logs_each_run_and_resumes_all_of_them_after_sigterm(t
         assert sorted(art.manifest["seed_batch"]) == keys  # trained (and resumed) as one batch
     losses = {r.data.tags["seed"]: r.data.metrics["loss/critic"] for r in runs}
     assert len(set(losses.values())) == 3  # three runs, not one copied
+
+
+def test_a_run_that_fails_in_its_batch_fails_alone_and_the_others_finish(smoke_cfg, monkeypatch):
+    import pipeline.batch
+    from combou_core.checkpoint import DivergenceError
+    from flows.flows import grid
+
+    real = pipeline.batch.run_seed_batch
+    planted = DivergenceError("combo diverged at epoch 2: q/data = nan (planted)")
+
+    def leader_fails(calls, ctxs, force=None):
+        results = real(calls, ctxs, force)
+        return [planted, *results[1:]]  # the batch trained them all; its first member reports a divergence
+
+    monkeypatch.setattr(pipeline.batch, "run_seed_batch", leader_fails)
+    cfg = smoke_cfg.replace(run=smoke_cfg.run.replace(batch_seeds=2))
+    out = grid(cfg, ["Hopper-v5"], ["cql"], [0, 1], name="t-seed-batch-fail", progress=False)
+    by_seed = {r.seed: r for r in out.runs}
+    assert by_seed[0].status == "FAILED" and "planted" in by_seed[0].error
+    assert by_seed[1].status == "FINISHED" and "final/normalized_score" in by_seed[1].metrics
+    # The follower's task ran after the failed leader and found its artifact, made by the batch.
+    follower = [s for s in out.stages if s["stage"] == "train_combo" and s.get("how") == "cached"]
+    assert len(follower) == 1 and "s1" in follower[0]["label"]

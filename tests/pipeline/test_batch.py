@@ -61,15 +61,27 @@ def test_batch_seeds_must_be_a_positive_integer():
 def test_seed_batches_group_the_calls_that_differ_only_by_seed(tmp_path):
     _, b1 = _calls(tmp_path)
     _, cql = _calls(tmp_path, "cql", seeds=(1, 0))
-    calls = [c for p in b1 + cql for c in (p["split"], p["train_combo"])] + [b1[0]["train_combo"]]
-    got = [[(c.config["variant"]["name"], c.config["seed"]) for c in b] for b in seed_batches(calls, 2)]
+    items = [("g", c) for p in b1 + cql for c in (p["split"], p["train_combo"])] + [("g", b1[0]["train_combo"])]
+    got = [[(c.config["variant"]["name"], c.config["seed"]) for c in b] for b in seed_batches(items, 2)]
     assert got == [[("b1", 0), ("b1", 1)], [("b1", 2)], [("cql", 0), ("cql", 1)]]
-    assert [len(b) for b in seed_batches(calls, 3)] == [3, 2]
-    assert [len(b) for b in seed_batches(calls, 1)] == [1, 1, 1, 1, 1]
+    assert [len(b) for b in seed_batches(items, 3)] == [3, 2]
+    assert [len(b) for b in seed_batches(items, 1)] == [1, 1, 1, 1, 1]
+    # Another group of the caller's (a sweep point) is batched apart, and a call that serves both
+    # groups is batched once, with the first.
+    _, b1_more = _calls(tmp_path, seeds=(3,))
+    two = [("point0", p["train_combo"]) for p in b1] + [("point1", b1[0]["train_combo"]),
+                                                         ("point1", b1_more[0]["train_combo"])]
+    assert [[c.config["seed"] for c in b] for b in seed_batches(two, 3)] == [[0, 1, 2], [3]]
+    # Calls of one seed with other inputs (v3 at two sizes of U) never share a batch.
+    _, v3_small = _calls(tmp_path, "v3", seeds=(0,))
+    _, v3_big = _calls(tmp_path, "v3", seeds=(0,), overrides=OVERRIDES + ("data.n_unlabeled=5000",))
+    same_seed = [("g", v3_small[0]["train_combo"]), ("g", v3_big[0]["train_combo"])]
+    assert same_seed[0][1].key != same_seed[1][1].key
+    assert [len(b) for b in seed_batches(same_seed, 3)] == [1, 1]
     # CDS variants and BC are not batched (the batched step implements neither).
     _, cds = _calls(tmp_path, "cds_uds")
     _, bc = _calls(tmp_path, "bc")
-    assert seed_batches([p["train_combo"] for p in cds] + [p["train_bc"] for p in bc], 3) == []
+    assert seed_batches([("g", p["train_combo"]) for p in cds] + [("g", p["train_bc"]) for p in bc], 3) == []
     # The key of a batched call is the key of the call trained alone: batching is in no key.
     _, batched = _calls(tmp_path, overrides=OVERRIDES + ("run.batch_seeds=3",))
     assert [p["train_combo"].key for p in batched] == [p["train_combo"].key for p in b1]
