@@ -102,7 +102,8 @@ def _run_batch(call: StageCall, settings: dict, ctx: StageContext):
         members.append((m["call"], StageContext(ctx.store, ctx.device, ctx.threads, ctx.matmul_precision,
                                                 on_epoch=lg, progress=False), m["force"]))
     try:
-        results = run_seed_batch([m[0] for m in members], [m[1] for m in members], [m[2] for m in members])
+        results = run_seed_batch([m[0] for m in members], [m[1] for m in members], [m[2] for m in members],
+                                 join_solo=settings.get("batch_join_solo", True))
     finally:
         for lg in loggers:
             if lg:
@@ -359,6 +360,8 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
                     wait.append(futures[i.key])
             settings["batch"] = [{"call": m, "run_id": children[run_of[m.key]], "force": m.key in force_keys}
                                  for m in followers[c.key]]
+            # Left to the grid, a run begun alone (before batching existed) goes on alone, exactly.
+            settings["batch_join_solo"] = cfg.run.batch_seeds is not None
         elif c.key in leader_of:
             submit(leader_of[c.key], run_of[leader_of[c.key].key])
             wait.append(allow_failure(futures[leader_of[c.key].key]))

@@ -35,6 +35,9 @@ from .stages import (STAGES, StageCall, StageContext, StageResult, _file_lock, _
 log = logging.getLogger("combou")
 
 BATCHED_STAGES = ("train_combo",)
+BATCH_MARK = "seed_batch.json"
+"""In a run's scratch directory beside its checkpoint: the run was (last) started by a seed batch,
+whose members' keys it lists."""
 
 
 def batchable(call: StageCall) -> bool:
@@ -79,9 +82,13 @@ def seed_batches(calls: Iterable[tuple[Hashable, StageCall]], size: int) -> list
 
 
 def run_seed_batch(calls: Sequence[StageCall], ctxs: Sequence[StageContext],
-                   force: Optional[Sequence[bool]] = None) -> list[Union[StageResult, BaseException]]:
+                   force: Optional[Sequence[bool]] = None,
+                   join_solo: bool = True) -> list[Union[StageResult, BaseException]]:
     """Compute (or find) every call of one seed batch; `ctxs[i]` is call i's context (its store is
-    the batch's, its `on_epoch` the run's tracker). Returns per call its StageResult, or the error
+    the batch's, its `on_epoch` the run's tracker). `join_solo` False: a run resumed from a checkpoint
+    that a solo run wrote (one started before batching, or with run.batch_seeds = 1) goes on alone,
+    so that it continues exactly as it began; runs that a batch started (`BATCH_MARK` in their
+    scratch directory) resume together either way. Returns per call its StageResult, or the error
     its run failed with (a `DivergenceError`); any other error is raised."""
     if not calls or len(calls) != len(ctxs):
         raise ValueError("run_seed_batch: needs one context per call, and at least one call")
@@ -107,10 +114,13 @@ def run_seed_batch(calls: Sequence[StageCall], ctxs: Sequence[StageContext],
                 results[i] = StageResult(c.stage, c.key, str(art.path), True, time.time() - t0, art.metrics)
             else:
                 todo.append(i)
-        by_epoch: dict[int, list[int]] = defaultdict(list)
+        sets: dict[object, list[int]] = defaultdict(list)  # runs that can share a step: one epoch
         for i in todo:
-            by_epoch[call_state(calls[i], store).epoch or 0].append(i)
-        for members in by_epoch.values():
+            state = call_state(calls[i], store)
+            started_solo = state.kind == "resumes" and not (
+                store.scratch_path(calls[i].stage, calls[i].key) / BATCH_MARK).exists()
+            sets[("alone", i) if started_solo and not join_solo else state.epoch or 0].append(i)
+        for members in sets.values():
             results.update(_compute(calls, ctxs, members, remote, t0))
     return [results[i] for i in range(len(calls))]
 
@@ -150,6 +160,8 @@ def _compute(calls, ctxs, members: list[int], remote, t0: float) -> dict[int, Un
                 return {i: e}
             trainers = {i: trainer}
         else:
+            for i in members:  # these runs' checkpoints are a batch's from now on
+                (setup[i][1] / BATCH_MARK).write_text(json.dumps([calls[j].key for j in members]))
             batch = BatchedCombo([builder(i) for i in members])
             trainers = dict(zip(members, batch.runs))
             log.info("%s: %d seeds as one batch (%s) from epoch %d", c0.stage, len(members),

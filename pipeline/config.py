@@ -64,7 +64,8 @@ class RunSettings(ConfigBase):
     batched stage call, up to this many per batch (`combou_core/batched.py`); 1: every run alone.
     Each run keeps its own artifact, key (the same as when trained alone), checkpoint and MLflow
     run. null: the grid's choice (`flows/parallelism.py`: on a GPU every seed of a group; on CPU the
-    fewest per batch that leave no more batches than workers). Not in any key."""
+    fewest per batch that leave no more batches than workers), except that a run resumed from a
+    checkpoint a solo run wrote goes on alone, exactly as it began. Not in any key."""
 
     def __post_init__(self):
         _positive(self, "final_window", "final_eval_episodes")

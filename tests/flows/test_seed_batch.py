@@ -18,8 +18,9 @@ def test_a_seed_batch_grid_logs_each_run_and_resumes_all_of_them_after_sigterm(t
     home = tmp_path / "home"
     env = launch_env(home, COMBOU_MLFLOW_BATCH_EPOCHS="1")
     cmd = [sys.executable, "-m", "flows.cli", "grid", "--envs", "hopper", "--variants", "b1", "--seeds", *SEEDS,
-           "--name", "batch", "--quiet", "--set", "combo.epochs=4", "--set", "combo.steps_per_epoch=30",
-           "--set", "run.batch_seeds=3"]
+           "--name", "batch", "--quiet", "--set", "combo.epochs=4", "--set", "combo.steps_per_epoch=30"]
+    # run.batch_seeds left to the grid: one worker (the local runner), so one batch of the 3 seeds;
+    # relaunched, the runs a batch began resume together.
     scratch = home / "scratch" / "train_combo"
     log = tmp_path / "first.log"
     with open(log, "w") as out:
@@ -75,8 +76,8 @@ def test_a_run_that_fails_in_its_batch_fails_alone_and_the_others_finish(smoke_c
     real = pipeline.batch.run_seed_batch
     planted = DivergenceError("combo diverged at epoch 2: q/data = nan (planted)")
 
-    def leader_fails(calls, ctxs, force=None):
-        results = real(calls, ctxs, force)
+    def leader_fails(*args, **kwargs):
+        results = real(*args, **kwargs)
         return [planted, *results[1:]]  # the batch trained them all; its first member reports a divergence
 
     monkeypatch.setattr(pipeline.batch, "run_seed_batch", leader_fails)

@@ -9,7 +9,7 @@ import pytest
 
 from combou_core.config import ConfigError
 from combou_core.variants import VARIANTS
-from pipeline.batch import run_seed_batch, seed_batches
+from pipeline.batch import BATCH_MARK, run_seed_batch, seed_batches
 from pipeline.config import load_config
 from pipeline.stages import CHECKPOINT, StageContext, combo_trainer, plan_run, run_plan
 from pipeline.store import ArtifactStore
@@ -108,27 +108,49 @@ def test_a_seed_batch_writes_each_run_under_its_own_key_with_its_solo_runs_metri
     assert all(r.cached for r in again)
 
 
+def _stop_after_first_epoch(store, call):
+    """A solo run of `call` stopped after epoch 1: its checkpoint in its scratch directory."""
+    import torch
+
+    inputs = {n: store.get(up.stage, up.key) for n, up in call.inputs}
+    torch.manual_seed(int(call.key[:15], 16))
+    tr = combo_trainer(call, inputs, StageContext(store, progress=False), store.scratch_dir(call.stage, call.key))
+    for _ in tr.run():
+        break
+    assert (store.scratch_path(call.stage, call.key) / CHECKPOINT).exists()
+
+
 def test_members_resumed_at_other_epochs_train_apart_and_still_match(upstream, solo_histories, tmp_path):
     home = tmp_path / "resumed"
     shutil.copytree(upstream, home)
     store, plans = _calls(home)
     calls = [p["train_combo"] for p in plans]
-    # Seed 1 was stopped after its first epoch (its checkpoint in its scratch directory).
-    c1 = calls[1]
-    inputs = {n: store.get(up.stage, up.key) for n, up in c1.inputs}
-    import torch
-
-    torch.manual_seed(int(c1.key[:15], 16))
-    tr = combo_trainer(c1, inputs, StageContext(store, progress=False), store.scratch_dir(c1.stage, c1.key))
-    for m in tr.run():
-        break
-    assert (store.scratch_path(c1.stage, c1.key) / CHECKPOINT).exists()
+    _stop_after_first_epoch(store, calls[1])
     reported = [[] for _ in calls]
     ctxs = [StageContext(store, progress=False, on_epoch=lambda stage, m, r=r: r.append(m["epoch"])) for r in reported]
     results = run_seed_batch(calls, ctxs)
     assert [r.cached for r in results] == [False] * 3
     assert store.get("train_combo", calls[0].key).manifest["seed_batch"] == [calls[0].key, calls[2].key]
-    assert store.get("train_combo", c1.key).manifest["seed_batch"] == [c1.key]
+    assert store.get("train_combo", calls[1].key).manifest["seed_batch"] == [calls[1].key]
     assert reported[1] == [1, 2, 3]  # the resumed run reports the epoch its checkpoint holds, then the rest
     for c, want in zip(calls, solo_histories):
         _close(json.loads(store.get("train_combo", c.key).file("history.json").read_text()), want)
+
+
+@pytest.mark.parametrize("join_solo", [False, True])
+def test_runs_begun_alone_go_on_alone_unless_asked_and_a_batchs_runs_resume_together(upstream, tmp_path, join_solo):
+    home = tmp_path / "begun"
+    shutil.copytree(upstream, home)
+    store, plans = _calls(home)
+    calls = [p["train_combo"] for p in plans]
+    for c in calls[:2]:  # seeds 0 and 1 begun as solo runs (no batch mark), stopped at epoch 1
+        _stop_after_first_epoch(store, c)
+    # Seed 2 begun by a batch (its mark), stopped at epoch 1 as well.
+    _stop_after_first_epoch(store, calls[2])
+    (store.scratch_path(calls[2].stage, calls[2].key) / BATCH_MARK).write_text(json.dumps([calls[2].key]))
+    run_seed_batch(calls, [StageContext(store, progress=False)] * 3, join_solo=join_solo)
+    together = [store.get("train_combo", c.key).manifest["seed_batch"] for c in calls]
+    if join_solo:
+        assert together == [[c.key for c in calls]] * 3
+    else:
+        assert together == [[c.key] for c in calls]
