@@ -25,12 +25,12 @@ import torch
 
 from combou_core import precision
 from combou_core.batched import BatchedCombo
-from combou_core.checkpoint import DivergenceError
+from combou_core.checkpoint import DivergenceError, rng_state, set_rng_state
 from combou_core.errors import CombouError
 
 from .remote import mirror_from_env
 from .stages import (STAGES, StageCall, StageContext, StageResult, _file_lock, _hold, _train,
-                     _versions, call_state, combo_trainer, save_combo, stage_precision)
+                     _versions, combo_trainer, save_combo, stage_precision)
 
 log = logging.getLogger("combou")
 
@@ -114,55 +114,59 @@ def run_seed_batch(calls: Sequence[StageCall], ctxs: Sequence[StageContext],
                 results[i] = StageResult(c.stage, c.key, str(art.path), True, time.time() - t0, art.metrics)
             else:
                 todo.append(i)
+        built = {i: _build(calls[i], ctxs[i], remote) for i in todo}
         sets: dict[object, list[int]] = defaultdict(list)  # runs that can share a step: one epoch
         for i in todo:
-            state = call_state(calls[i], store)
-            started_solo = state.kind == "resumes" and not (
-                store.scratch_path(calls[i].stage, calls[i].key) / BATCH_MARK).exists()
-            sets[("alone", i) if started_solo and not join_solo else state.epoch or 0].append(i)
+            tr = built[i][0]
+            started_solo = tr.resumed_from is not None and not (built[i][2] / BATCH_MARK).exists()
+            sets[("alone", i) if started_solo and not join_solo else tr.epoch].append(i)
         for members in sets.values():
-            results.update(_compute(calls, ctxs, members, remote, t0))
+            results.update(_train_set(calls, ctxs, members, built, remote, t0))
     return [results[i] for i in range(len(calls))]
 
 
-def _compute(calls, ctxs, members: list[int], remote, t0: float) -> dict[int, Union[StageResult, BaseException]]:
+def _build(call: StageCall, ctx: StageContext, remote):
+    """(trainer, the RNG state its construction left, its scratch directory): built as run_stage builds
+    it, from a seed of its own key (the trainer then seeds itself or restores its checkpoint's state)."""
+    store = ctx.store
+    inputs = {}
+    for name, up in call.inputs:
+        a = store.get(up.stage, up.key) or (remote.pull(up.stage, up.key) if remote else None)
+        if a is None:
+            raise CombouError(f"{call.stage} {call.label}: input {name} ({up.stage} {up.key}) is not in the store")
+        inputs[name] = a
+    scratch = store.scratch_dir(call.stage, call.key)
+    torch.set_num_threads(ctx.threads)
+    torch.manual_seed(int(call.key[:15], 16))
+    trainer = combo_trainer(call, inputs, ctx, scratch)
+    return trainer, rng_state(), scratch
+
+
+def _train_set(calls, ctxs, members: list[int], built, remote, t0: float) -> dict[int, Union[StageResult, BaseException]]:
+    """Train runs `members` (built, at one epoch) to the end, alone or as one batch, and store each."""
     store = ctxs[0].store
-    torch.set_num_threads(ctxs[0].threads)
-    setup = {}
-    for i in members:
-        c = calls[i]
-        inputs = {}
-        for name, up in c.inputs:
-            a = store.get(up.stage, up.key) or (remote.pull(up.stage, up.key) if remote else None)
-            if a is None:
-                raise CombouError(f"{c.stage} {c.label}: input {name} ({up.stage} {up.key}) is not in the store")
-            inputs[name] = a
-        setup[i] = (inputs, store.scratch_dir(c.stage, c.key))
     c0 = calls[members[0]]
     prec = stage_precision(c0.stage, c0.config.get("matmul_precision") or ctxs[members[0]].matmul_precision,
                            ctxs[members[0]].device)
-
-    def builder(i):
-        def build():
-            # As run_stage: the stage starts from a seed of its own key (the trainer then seeds itself).
-            torch.manual_seed(int(calls[i].key[:15], 16))
-            return combo_trainer(calls[i], setup[i][0], ctxs[i], setup[i][1])
-        return build
-
     out: dict[int, Union[StageResult, BaseException]] = {}
     with precision.matmul_precision(prec):
         if len(members) == 1:
             (i,) = members
-            trainer = builder(i)()
+            trainer, rng, scratch = built[i]
+            set_rng_state(rng)  # the stream the trainer's construction left, as in run_stage
             try:
-                _train(trainer, trainer.cfg.epochs, calls[i], ctxs[i], setup[i][1], "COMBO")
+                _train(trainer, trainer.cfg.epochs, calls[i], ctxs[i], scratch, "COMBO")
             except DivergenceError as e:
                 return {i: e}
             trainers = {i: trainer}
         else:
             for i in members:  # these runs' checkpoints are a batch's from now on
-                (setup[i][1] / BATCH_MARK).write_text(json.dumps([calls[j].key for j in members]))
-            batch = BatchedCombo([builder(i) for i in members])
+                (built[i][2] / BATCH_MARK).write_text(json.dumps([calls[j].key for j in members]))
+
+            def resume(i):  # each run's stream is the one its construction left
+                return lambda: (set_rng_state(built[i][1]), built[i][0])[1]
+
+            batch = BatchedCombo([resume(i) for i in members])
             trainers = dict(zip(members, batch.runs))
             log.info("%s: %d seeds as one batch (%s) from epoch %d", c0.stage, len(members),
                      ", ".join(calls[i].label for i in members), batch.epoch)
@@ -175,8 +179,8 @@ def _compute(calls, ctxs, members: list[int], remote, t0: float) -> dict[int, Un
                     ctxs[members[r]].report(calls[members[r]].stage, m)
                 if hold and batch.epoch == hold:
                     for i in members:
-                        (setup[i][1] / "held").write_text(str(os.getpid()))
-                    _hold(setup[members[0]][1])
+                        (built[i][2] / "held").write_text(str(os.getpid()))
+                    _hold(built[members[0]][2])
             for r, e in batch.failed.items():
                 out[members[r]] = e
                 del trainers[members[r]]

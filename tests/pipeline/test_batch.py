@@ -135,6 +135,10 @@ def test_members_resumed_at_other_epochs_train_apart_and_still_match(upstream, s
     assert reported[1] == [1, 2, 3]  # the resumed run reports the epoch its checkpoint holds, then the rest
     for c, want in zip(calls, solo_histories):
         _close(json.loads(store.get("train_combo", c.key).file("history.json").read_text()), want)
+    # A set of one trains as run_stage trains it: seed 1's run equals the solo run exactly.
+    untimed = lambda hs: [{k: v for k, v in h.items() if not k.startswith("time/")} for h in hs]  # noqa: E731
+    alone = json.loads(store.get("train_combo", calls[1].key).file("history.json").read_text())
+    assert untimed(alone) == untimed(solo_histories[1])
 
 
 @pytest.mark.parametrize("join_solo", [False, True])
