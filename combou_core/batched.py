@@ -21,6 +21,8 @@ The stacked tensors are the master copy while training; a run's trainer is broug
 (`DivergenceError` at its epoch's end) leaves the batch; the others go on. Model rollouts run run by
 run (each with its own models and buffer, every `rollout.every` steps, so their cost per step is
 small). Not batched: variants with a CDS filter and CUDA graphs (the trainer refuses them).
+On CUDA each run's generator lives on the device; the equality with solo runs is tested on CPU only
+(no GPU was available when this was written, 2026-12-24).
 """
 
 from __future__ import annotations

@@ -2,7 +2,8 @@
 
 All randomness in the core draws from torch's global generator (and numpy is not used for sampling),
 so the RNG state of a run is exactly torch's CPU (and CUDA) state, and a resumed run replays the same
-stream as an uninterrupted one.
+stream as an uninterrupted one. (A seed batch, `batched.py`, draws each run's numbers from a generator
+of the run's own and saves its state as that run's global state: the checkpoint is a solo run's.)
 """
 
 from __future__ import annotations
