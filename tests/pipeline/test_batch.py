@@ -104,7 +104,8 @@ def test_a_seed_batch_writes_each_run_under_its_own_key_with_its_solo_runs_metri
         assert {"policy.pt", "agent.pt", "history.json"} <= set(art.manifest["files"])
         assert art.manifest["seed_batch"] == [x.key for x in calls]
         _close(json.loads(art.file("history.json").read_text()), want)
-        assert not store.scratch_path("train_combo", c.key).exists()  # scratch cleared, as run_stage does
+        # scratch keeps only the final state, as run_stage leaves it (for a longer run to extend)
+        assert [p.name for p in store.scratch_path("train_combo", c.key).iterdir()] == [CHECKPOINT]
     # Run again: every member is found in the store, nothing is trained.
     again = run_seed_batch(calls, [StageContext(store, progress=False)] * 3)
     assert all(r.cached for r in again)
