@@ -166,7 +166,8 @@ def _print_dry_run(name: str, planned) -> int:
 
 
 def cmd_grid(args) -> int:
-    from .flows import dry_run, grid
+    from .flows import grid
+    from .grid_plan import dry_run
 
     sweeping = args.command == "grid"  # `run` is one point: no sweeps
     cfg = _config(args, sweep_ok=sweeping)

@@ -16,7 +16,7 @@ import logging
 import os
 import time
 from collections import defaultdict
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Optional
 
@@ -34,16 +34,17 @@ from combou_core.errors import CombouError  # noqa: E402
 from combou_core.variants import VARIANTS, VariantSpec, family  # noqa: E402
 from pipeline.batch import seed_batches  # noqa: E402
 from pipeline.config import PipelineConfig, flatten  # noqa: E402
-from pipeline.remote import mirror_from_env  # noqa: E402
 from pipeline.plan import calls_of, plan_calls, plan_run, policy_call  # noqa: E402
-from pipeline.runner import CallState, call_state, run_stage  # noqa: E402
+from pipeline.runner import run_stage  # noqa: E402
 from pipeline.stages import POLICY_STAGES, TRAINING_STAGES, StageCall, StageContext, stage_precision  # noqa: E402
-from pipeline.sweep import Sweep, SweepPoint  # noqa: E402
+from pipeline.sweep import Sweep  # noqa: E402
 from pipeline.store import MANIFEST, ArtifactStore, combou_home  # noqa: E402
 
 from . import lifecycle  # noqa: E402
+from .grid_plan import forced_keys, plan_grid, seed_batchable  # noqa: E402
 from .locks import ProcessSafeLockManager  # noqa: E402
 from .prefect_api import flow_api_server  # noqa: E402
+from .run_finish import RunOutcome, finish_run  # noqa: E402
 from .tracking import EpochLogger, Tracker, mark_stale_runs  # noqa: E402
 
 log = logging.getLogger("combou")
@@ -139,19 +140,6 @@ def stage_line(res: dict) -> str:
 
 
 @dataclass
-class RunOutcome:
-    env: str
-    variant: str
-    seed: int
-    run_id: str
-    status: str
-    metrics: dict = field(default_factory=dict)
-    error: str = ""
-    sweep: str = ""
-    """The run's sweep point ('n_labeled=1000'), '' without a sweep."""
-
-
-@dataclass
 class GridOutcome:
     name: str
     parent_run_id: str
@@ -177,8 +165,8 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     store = ArtifactStore()
     sweep = sweep or Sweep()
     points = sweep.points(cfg)
-    plans = _plan_grid(points, envs, variants, seeds, store)
-    force_keys = _force_keys(plans, force_stages, force_scope or {}, downstream)
+    plans = plan_grid(points, envs, variants, seeds, store)
+    force_keys = forced_keys(plans, force_stages, force_scope or {}, downstream)
     if any("render" in calls for calls in plans.values()):
         _require_gl()
     chosen = choose_parallelism(grid_width(plans), runner, cfg.run.device, usable_cores(), workers,
@@ -187,7 +175,7 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     if (workers, cfg.run.threads) != chosen:
         log.info("%d worker(s) x %d thread(s) (flows/parallelism.py; --workers and run.threads set them)", *chosen)
     workers, threads = chosen
-    groups = seed_batches(_seed_batchable(plans), max(1, len(plans)))
+    groups = seed_batches(seed_batchable(plans), max(1, len(plans)))
     batch = choose_batch_seeds(cfg.run.batch_seeds, cfg.run.device, workers, [len(g) for g in groups])
     if batch > 1 and any(len(g) > 1 for g in groups):
         log.info("COMBO runs that differ only by seed train in batches of up to %d (run.batch_seeds)", batch)
@@ -196,52 +184,6 @@ def grid(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[
     with _flow_api(lambda: Tracker(name)):  # MLflow's import and store setup while the API boots
         return f(cfg_dict=cfg.to_dict(), runs=runs, name=name, force_keys=sorted(force_keys), progress=progress,
                  sweep_axes=[[k, list(v)] for k, v in sweep.axes], threads=threads, batch_seeds=batch)
-
-
-def _seed_batchable(plans: dict):
-    """Each run's policy call with its (env, variant, sweep point): the runs that may share a seed batch."""
-    return (((env, variant, point), policy_call(calls)) for (env, variant, _, point), calls in plans.items())
-
-
-def _plan_grid(points: list[SweepPoint], envs: list[str], variants: list[str], seeds: list[int],
-               store: ArtifactStore) -> dict[tuple, dict[str, StageCall]]:
-    """(env, variant, seed, point index) -> that run's stage calls. A plan that fails (a dataset too
-    small for a point's sizes, say) raises naming the point."""
-    plans = {}
-    for i, p in enumerate(points):
-        try:
-            for e in envs:
-                for v in variants:
-                    for s in seeds:
-                        plans[(e, v, s, i)] = plan_run(p.config, e, VARIANTS[v], s, store)
-        except CombouError as err:
-            if not p.values:
-                raise
-            raise type(err)(f"sweep point {p.suffix}: {err}") from None
-    return plans
-
-
-@dataclass
-class PlannedRun:
-    env: str
-    variant: str
-    seed: int
-    sweep: str
-    """The run's sweep point ('n_labeled=1000'), '' without a sweep."""
-    states: list[tuple[StageCall, CallState]]
-    """Each of its stage calls once, inputs first, with what running it would do now."""
-
-
-def dry_run(cfg: PipelineConfig, envs: list[str], variants: list[str], seeds: list[int],
-            sweep: Optional[Sweep] = None) -> list[PlannedRun]:
-    """What `grid` would do with these arguments, planned as it plans (bad input fails the same way)
-    and read from the store without computing, writing or starting anything."""
-    store, points, out = ArtifactStore(), (sweep or Sweep()).points(cfg), []
-    remote = mirror_from_env(store)
-    for (e, v, s, i), calls in _plan_grid(points, envs, variants, seeds, store).items():
-        unique = {c.key: c for c in plan_calls(calls)}  # a call reached twice (L's split) is listed once
-        out.append(PlannedRun(e, v, s, points[i].suffix, [(c, call_state(c, store, remote)) for c in unique.values()]))
-    return out
 
 
 def _require_gl() -> None:
@@ -261,25 +203,6 @@ def _flow_api(meanwhile=None):
         meanwhile()
     with api.ready() if api else contextlib.nullcontext():
         yield
-
-
-def _force_keys(plans: dict, stages: tuple[str, ...], scope: dict, downstream: bool) -> set[str]:
-    """Keys to recompute: the named stages of the runs in scope, plus (downstream) what reads them."""
-    keys: set[str] = set()
-    for (env, variant, seed, _), calls in plans.items():
-        if any(scope.get(k) not in (None, v) for k, v in (("env", env), ("variant", variant), ("seed", seed))):
-            continue
-        keys |= {k for s in stages for k in calls_of(calls, s)}
-    if downstream and keys:
-        changed = True
-        while changed:
-            changed = False
-            for calls in plans.values():
-                for c in plan_calls(calls):
-                    if c.key not in keys and any(i.key in keys for _, i in c.inputs):
-                        keys.add(c.key)
-                        changed = True
-    return keys
 
 
 @flow(name="combou-grid", log_prints=True, persist_result=False)
@@ -347,7 +270,7 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
         run_of.setdefault(policy_call(calls).key, run)
     followers: dict[str, list[StageCall]] = {}
     leader_of: dict[str, StageCall] = {}
-    for members in seed_batches(_seed_batchable(plans), batch_seeds):
+    for members in seed_batches(seed_batchable(plans), batch_seeds):
         if len(members) > 1:
             followers[members[0].key] = members[1:]
             leader_of.update({m.key: members[0] for m in members[1:]})
@@ -407,79 +330,13 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
             keys.discard(key)
             if not keys:  # the run's last stage
                 del pending[run]
-                finished[run] = _finish_run(tracker, children[run], plans[run], futures, run, points[run[3]].suffix)
+                finished[run] = finish_run(tracker, children[run], plans[run], futures, run, points[run[3]].suffix)
     outcomes = [finished[run] for run in plans]
     ok = all(r.status == "FINISHED" for r in outcomes)
     tracker.log_metrics(parent, {"grid/runs": len(outcomes), "grid/failed": sum(r.status != "FINISHED" for r in outcomes),
                                  "grid/seconds": time.time() - t0})
     tracker.finish(parent, "FINISHED" if ok else "FAILED")
     return GridOutcome(name, parent, outcomes, stages, time.time() - t0)
-
-
-def _state_error(state) -> str:
-    try:
-        state.result(raise_on_failure=True)
-    except BaseException as e:  # noqa: BLE001 - we report whatever the stage raised
-        return f"{type(e).__name__}: {e}".splitlines()[0]
-    return state.message or state.name
-
-
-def _finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: tuple, point: str) -> RunOutcome:
-    env, variant, seed, _ = run
-    failed = [c for c in plan_calls(calls) if not futures[c.key].state.is_completed()]
-    if failed:
-        first = failed[0]
-        err = f"{first.stage} {first.label}: {_state_error(futures[first.key].state)}"
-        with tracker.exclusive():  # a concurrent launch of the same grid may tag this run too
-            tracker.set_tag(run_id, "combou.error", err[:5000])
-            tracker.finish(run_id, "FAILED")
-        return RunOutcome(env, variant, seed, run_id, "FAILED", error=err, sweep=point)
-    with tracker.exclusive():  # a concurrent launch of the same grid finishes this run too
-        return _log_finished_run(tracker, run_id, calls, run, point)
-
-
-def _log_finished_run(tracker: Tracker, run_id: str, calls: dict, run: tuple, point: str) -> RunOutcome:
-    env, variant, seed, _ = run
-    store = ArtifactStore()
-    pol = policy_call(calls)
-    policy = store.get(pol.stage, pol.key, verify=False)
-    ev = store.get("evaluate", calls["evaluate"].key, verify=False)
-    assert policy is not None and ev is not None
-    models = [s for s in ("train_dynamics", "train_reward") if s in calls]  # none for CQL and BC
-    for stage in models:
-        art = store.get(stage, calls[stage].key, verify=False)
-        if art is not None and art.file("history.json").exists():
-            tracker.log_history(run_id, json.loads(art.file("history.json").read_text()),
-                                marker=f"{stage.removeprefix('train_')}/epoch")
-    history = json.loads(policy.file("history.json").read_text())
-    tracker.log_history(run_id, history)
-    final = json.loads(ev.file("eval.json").read_text())
-    last_epoch = int(history[-1]["epoch"]) if history else 0
-    tracker.log_metrics(run_id, final, step=last_epoch)
-    for stage in (pol.stage, *models):
-        tracker.set_tag(run_id, f"artifact.{stage}", calls[stage].key)
-        art = policy if stage == pol.stage else store.get(stage, calls[stage].key, verify=False)
-        if art is not None:  # artifacts made before the setting existed ran in fp32
-            tracker.set_tag(run_id, f"matmul_precision.{stage}", art.manifest.get("matmul_precision", "highest"))
-            tracker.set_tag(run_id, f"matmul_products.{stage}", art.manifest.get("matmul_products", "fp32"))
-    cpu = policy.manifest.get("versions", {}).get("cpu")  # the CPU that trained the policy (finished it, if resumed elsewhere)
-    if cpu:
-        tracker.set_tag(run_id, "cpu", cpu)
-    if "render" in calls:  # the videos of the final policy, under the names `combou render` gives them
-        rendered = store.get("render", calls["render"].key, verify=False)
-        assert rendered is not None
-        logged = {a.path for a in tracker.client.list_artifacts(run_id, "videos")}
-        for f in sorted(rendered.path.iterdir()):
-            if f.suffix in (".mp4", ".gif") and f"videos/{f.name}" not in logged:
-                tracker.log_artifact(run_id, f, "videos")
-    if not tracker.client.list_artifacts(run_id, "models"):
-        tracker.log_artifact(run_id, policy.file("policy.pt"), "models")
-        for stage in models:
-            art = store.get(stage, calls[stage].key, verify=False)
-            if art is not None:
-                tracker.log_artifact(run_id, art.file(f"{stage.removeprefix('train_')}.pt"), "models")
-    tracker.finish(run_id, "FINISHED")
-    return RunOutcome(env, variant, seed, run_id, "FINISHED", final, sweep=point)
 
 
 @flow(name="combou-stage", log_prints=True, persist_result=False)

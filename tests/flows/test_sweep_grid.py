@@ -322,7 +322,7 @@ def test_a_dry_run_says_what_would_run_and_runs_nothing(n_grid, smoke_cfg, home,
 
 def _check_dry_runs(smoke_cfg, sweep, home, capsys):
     from flows.cli import main
-    from flows.flows import dry_run
+    from flows.grid_plan import dry_run
 
     before = _file_states(home)
     argv = ["grid", "--envs", "hopper", "--variants", "b1", "v3", "--name", "t-sweep-n", "--sweep",
