@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import sys
 import tempfile
 from collections import Counter
@@ -347,8 +348,14 @@ def main(argv: Optional[list[str]] = None) -> int:
     # OpenGL_accelerate line, alembic, mlflow, httpx, prefect) stays off stderr
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     logging.getLogger("combou").setLevel(logging.INFO)
+    if os.environ.get("COMBOU_HOME"):  # a home set by hand is checked first, --help and --version included:
+        try:                           # a misconfigured shell is told at once, in one line
+            check_home()
+        except CombouError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     parser = build_parser()
-    args = parser.parse_args(argv)  # --help and --version print and exit here, before the home is looked at
+    args = parser.parse_args(argv)  # --help and --version print and exit here: the default home is not needed
     # grid/run/stage: SIGINT and SIGTERM end the launch and every process it started; expert train:
     # they stop it at its next checkpoint (flows/lifecycle.py)
     if args.command in lifecycle.COMMANDS:

@@ -1,6 +1,7 @@
-"""A COMBOU_HOME that cannot be used is one line on stderr and exit code 2 for every command, with
-nothing written anywhere; `--help` and `--version` need no home at all, and importing the package
-creates nothing (no ./.combou in the folder a command runs from). Each case runs the installed
+"""A COMBOU_HOME that cannot be used is one line on stderr and exit code 2 for every command, `--help`
+and `--version` included when the home was set by hand, with nothing written anywhere; with the
+default home `--help` and `--version` need none at all, and importing the package creates nothing (no
+./.combou in the folder a command runs from). Each case runs the installed
 `combou` entry point in a fresh process, as a user's shell does."""
 
 from __future__ import annotations
@@ -40,8 +41,9 @@ def _assert_one_line_exit_2(out: subprocess.CompletedProcess, home: Path, why: s
 
 
 def _assert_help_works(home: Path, cwd: Path, **kw) -> None:
-    out = _combou(["--help"], home, cwd, **kw)
-    assert out.returncode == 0 and out.stdout.startswith("usage: combou") and out.stderr == "", out.stderr[-2000:]
+    """With the bad home set by hand, `--help` and `--version` say so in the same one line."""
+    for argv in (["--help"], ["--version"]):
+        _assert_one_line_exit_2(_combou(argv, home, cwd, **kw), home, "")
 
 
 @pytest.fixture
