@@ -44,7 +44,7 @@ from . import lifecycle  # noqa: E402
 from .grid_plan import forced_keys, plan_grid, seed_batchable  # noqa: E402
 from .locks import ProcessSafeLockManager  # noqa: E402
 from .prefect_api import flow_api_server  # noqa: E402
-from .run_finish import RunOutcome, finish_run  # noqa: E402
+from .run_finish import RunOutcome, finish_run, state_error  # noqa: E402
 from .tracking import EpochLogger, Tracker, mark_stale_runs  # noqa: E402
 
 log = logging.getLogger("combou")
@@ -325,7 +325,7 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
             logger.info("%s", stage_line(stages[-1]))
         else:
             stages.append({"stage": c.stage, "key": key, "label": shown(c), "how": state.name.lower(),
-                           "error": _state_error(state)})
+                           "error": state_error(state)})
         for run, keys in list(pending.items()):
             keys.discard(key)
             if not keys:  # the run's last stage

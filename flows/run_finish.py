@@ -25,7 +25,7 @@ class RunOutcome:
     """The run's sweep point ('n_labeled=1000'), '' without a sweep."""
 
 
-def _state_error(state) -> str:
+def state_error(state) -> str:
     try:
         state.result(raise_on_failure=True)
     except BaseException as e:  # noqa: BLE001 - we report whatever the stage raised
@@ -38,7 +38,7 @@ def finish_run(tracker: Tracker, run_id: str, calls: dict, futures: dict, run: t
     failed = [c for c in plan_calls(calls) if not futures[c.key].state.is_completed()]
     if failed:
         first = failed[0]
-        err = f"{first.stage} {first.label}: {_state_error(futures[first.key].state)}"
+        err = f"{first.stage} {first.label}: {state_error(futures[first.key].state)}"
         with tracker.exclusive():  # a concurrent launch of the same grid may tag this run too
             tracker.set_tag(run_id, "combou.error", err[:5000])
             tracker.finish(run_id, "FAILED")
