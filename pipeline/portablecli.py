@@ -20,7 +20,6 @@ def runs_to_plans(cfg, specs: list[str], store) -> list[dict]:
     from combou_core.variants import VARIANTS
 
     from .plan import plan_run
-    from .store import ArtifactStore
 
     plans = []
     for spec in specs:
