@@ -27,11 +27,10 @@ from filelock import FileLock
 from combou_core import precision
 from combou_core.batched import BatchedCombo
 from combou_core.checkpoint import DivergenceError, rng_state, set_rng_state
-from combou_core.errors import CombouError
 
 from .extend import CHECKPOINT
 from .remote import mirror_from_env
-from .runner import StageResult, _versions
+from .runner import StageResult, _versions, input_artifacts
 from .stages import STAGES, StageCall, StageContext, _hold, _train, combo_trainer, save_combo, stage_precision
 
 log = logging.getLogger("combou")
@@ -132,12 +131,7 @@ def _build(call: StageCall, ctx: StageContext, remote):
     """(trainer, the RNG state its construction left, its scratch directory): built as run_stage builds
     it, from a seed of its own key (the trainer then seeds itself or restores its checkpoint's state)."""
     store = ctx.store
-    inputs = {}
-    for name, up in call.inputs:
-        a = store.get(up.stage, up.key) or (remote.pull(up.stage, up.key) if remote else None)
-        if a is None:
-            raise CombouError(f"{call.stage} {call.label}: input {name} ({up.stage} {up.key}) is not in the store")
-        inputs[name] = a
+    inputs = input_artifacts(call, store, remote)
     scratch = store.scratch_dir(call.stage, call.key)
     torch.set_num_threads(ctx.threads)
     torch.manual_seed(int(call.key[:15], 16))

@@ -66,6 +66,17 @@ class StageResult:
     metrics: dict = field(default_factory=dict)
 
 
+def input_artifacts(call: StageCall, store: ArtifactStore, remote) -> dict:
+    """The call's input artifacts by name, from the store or the mirror; a CombouError naming one missing."""
+    inputs = {}
+    for name, c in call.inputs:
+        a = store.get(c.stage, c.key) or (remote.pull(c.stage, c.key) if remote else None)
+        if a is None:
+            raise CombouError(f"{call.stage} {call.label}: input {name} ({c.stage} {c.key}) is not in the store")
+        inputs[name] = a
+    return inputs
+
+
 def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageResult:
     """Compute `call` (its inputs must be in the store) or find it cached. `force` recomputes it."""
     store, t0 = ctx.store, time.time()
@@ -86,12 +97,7 @@ def run_stage(call: StageCall, ctx: StageContext, force: bool = False) -> StageR
             art = remote.pull(call.stage, key)
         if art is not None:
             return StageResult(call.stage, key, str(art.path), True, time.time() - t0, art.metrics)
-        inputs = {}
-        for name, c in call.inputs:
-            a = store.get(c.stage, c.key) or (remote.pull(c.stage, c.key) if remote else None)
-            if a is None:
-                raise CombouError(f"{call.stage} {call.label}: input {name} ({c.stage} {c.key}) is not in the store")
-            inputs[name] = a
+        inputs = input_artifacts(call, store, remote)
         torch.set_num_threads(ctx.threads)
         # Every stage starts from a seed of its own key: results never depend on what ran before in
         # the worker (thread, process, Dask or Ray), only on the stage's config and inputs.
