@@ -47,9 +47,10 @@ class RunSettings(ConfigBase):
     CPU, where one thread per worker and one worker per core ran fastest)."""
     matmul_precision: str = "auto"
     """Float32 matmuls of the training stages (dynamics, reward, COMBO): "highest" (fp32), "bf16"
-    (bf16 products, fp32 accumulation, on a CPU with AMX) or "auto" (bf16 where the CPU has AMX and
-    learning parity was shown, `combou_core/precision.py`). Not in the artifact keys where parity was
-    shown; each stage's manifest records what it ran with."""
+    (oneDNN's kernels on a CPU with bf16 GEMM kernels: bf16 products on AMX, fp32 ones at ~2.2x MKL's
+    rate on AVX512_BF16 alone) or "auto" (bf16 where the CPU has those kernels and learning parity was
+    shown, `combou_core/precision.py`). `auto` is in no artifact key, an explicit value is in the
+    training stages' keys; each stage's manifest records what it ran with (`matmul_products`)."""
     final_window: int = 100
     """`final/normalized_score` = mean eval score over this many last evaluations (the paper: last 100 of
     1000 epochs, evaluated every epoch)."""
