@@ -95,8 +95,8 @@ def _sweep(args, cfg):
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", default="smoke",
-                   help="smoke (3 epochs x 50 steps: a check that it runs) | cpu | study | paper "
-                        "(pipeline/profiles/*.toml)")
+                   help="smoke (3 epochs x 50 steps: a check that it runs) | cpu | study | budget (the study "
+                        "on the paper's 1000-epoch schedule) | paper (pipeline/profiles/*.toml)")
     p.add_argument("--config", action="append", metavar="FILE",
                    help="TOML or YAML file merged over the profile (repeatable)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
