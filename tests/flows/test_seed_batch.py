@@ -81,7 +81,7 @@ def test_a_run_that_fails_in_its_batch_fails_alone_and_the_others_finish(smoke_c
         return [planted, *results[1:]]  # the batch trained them all; its first member reports a divergence
 
     monkeypatch.setattr(pipeline.batch, "run_seed_batch", leader_fails)
-    # Steps per epoch no other test uses: the session's shared home may hold smoke cql runs of other
+    # Steps per epoch no other test uses: the flow tests' shared home may hold smoke cql runs of other
     # files (run.batch_seeds is in no key), which would be cache hits here and never batch.
     cfg = smoke_cfg.replace(run=smoke_cfg.run.replace(batch_seeds=2),
                             combo=smoke_cfg.combo.replace(steps_per_epoch=smoke_cfg.combo.steps_per_epoch + 7))
