@@ -54,7 +54,8 @@ usage() {
 Parts of a step (environment variables): GRID_ENVS GRID_VARIANTS GRID_SEEDS (grid); BASE_ENVS
 BASE_VARIANTS BASE_SEEDS (baselines); STARTS_ENVS STARTS_SEEDS (starts); PAR_SEEDS (parity);
 CAND_SEEDS (candidates); CDS_ENVS CDS_SEEDS (cds-top); SWEEP_VARIANTS SWEEP_SEEDS LB_POINTS UQ_POINTS
-(label-budget, u-quality); CROSS_ENVS CROSS_SEEDS CROSS_VARIANTS (crosscheck).
+(label-budget, u-quality); CROSS_ENVS CROSS_SEEDS CROSS_VARIANTS (crosscheck); BUDGET_VARIANTS
+(budget-walker2d, budget-hopper: e.g. "v2 v3" to bring those two to a milestone first).
 Add --dry-run to a step's `combou grid` line to see what a store lacks without running anything.
 EOF
 }
@@ -230,12 +231,12 @@ do_report() {
 do_budget-walker2d() {
   # The budget profile (pipeline/profiles/budget.toml): the study's data and nets on the paper's
   # 1000-epoch schedule, read at epochs 100, 300 and 1000 of one run.
-  combou grid --envs walker2d --variants b1 v1 v2 v3 --seeds 0 --profile budget --name budget \
+  combou grid --envs walker2d --variants ${BUDGET_VARIANTS:-b1 v1 v2 v3} --seeds 0 --profile budget --name budget \
     --runner process --workers "$WORKERS"
   budget_report
 }
 do_budget-hopper() {
-  combou grid --envs hopper --variants b1 v1 v2 v3 --seeds 0 --profile budget --name budget \
+  combou grid --envs hopper --variants ${BUDGET_VARIANTS:-b1 v1 v2 v3} --seeds 0 --profile budget --name budget \
     --runner process --workers "$WORKERS"
   budget_report
 }
