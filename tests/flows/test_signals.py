@@ -58,6 +58,18 @@ def child_env(home: Path, **extra: str) -> dict[str, str]:
     return env
 
 
+def launch_ui(home: Path, *args: str, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+              **extra: str) -> tuple[subprocess.Popen, int]:
+    """`combou ui ARGS` on a free loopback port in its own session: (the process, the port)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ui = subprocess.Popen([sys.executable, "-m", "flows.cli", "ui", *args, "--port", str(port)],
+                          env=child_env(home, **extra), cwd=ROOT, stdout=stdout, stderr=stderr, text=True,
+                          start_new_session=True)
+    return ui, port
+
+
 def poll(check, timeout: float, interval: float = 0.1):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -439,14 +451,9 @@ def test_a_launcher_killed_outright_leaves_no_process_behind(tmp_path):
 def test_ui_sigterm_ends_the_mlflow_server_and_frees_the_port(tmp_path, killed_launch):
     # Runs a launch killed by SIGKILL left RUNNING: the UI marks them KILLED before it serves them.
     parent, child = killed_launch(tmp_path / "home", "ident-ui")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     log = tmp_path / "ui.log"
     with open(log, "w") as err_f:
-        ui = subprocess.Popen([sys.executable, "-m", "flows.cli", "ui", "--port", str(port)],
-                              env=child_env(tmp_path / "home"), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err_f,
-                              start_new_session=True)
+        ui, port = launch_ui(tmp_path / "home", stderr=err_f)
     tree: dict[int, float] = {}
 
     def healthy() -> bool:

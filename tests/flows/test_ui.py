@@ -7,11 +7,8 @@ from __future__ import annotations
 import json
 import re
 import signal
-import socket
 import subprocess
-import sys
 import urllib.request
-from pathlib import Path
 
 import pytest
 
@@ -19,7 +16,7 @@ from flows import mlflow_view
 from flows.cli import main
 from flows.tracking import Tracker, grid_to_browse
 
-from test_signals import ROOT, child_env, poll
+from test_signals import launch_ui, poll
 
 URL = re.compile(r"^grid (\S+): (http://127\.0\.0\.1:(\d+)/#/experiments/(\d+)/runs\?(\S+))$")
 
@@ -88,16 +85,11 @@ def test_ui_without_a_store_exits_2_and_creates_none(tmp_path, monkeypatch, caps
 
 
 def test_ui_prints_the_grids_url_opens_it_once_served_and_serves_that_experiment(store, tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     opened = tmp_path / "opened"
     browser = tmp_path / "browser"  # what `webbrowser` runs for --open (BROWSER): notes the URL
     browser.write_text(f'#!/bin/sh\necho "$1" > {opened}.tmp && mv {opened}.tmp {opened}\n')
     browser.chmod(0o755)
-    ui = subprocess.Popen([sys.executable, "-m", "flows.cli", "ui", "--name", "older", "--port", str(port), "--open"],
-                          env=child_env(store["home"], BROWSER=str(browser)), cwd=ROOT, stdout=subprocess.PIPE,
-                          stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    ui, port = launch_ui(store["home"], "--name", "older", "--open", stdout=subprocess.PIPE, BROWSER=str(browser))
     try:
         line = ui.stdout.readline().strip()
         m = URL.match(line)
@@ -118,14 +110,9 @@ def test_ui_prints_the_grids_url_opens_it_once_served_and_serves_that_experiment
 
 
 def test_ui_says_it_waits_prints_the_url_once_served_and_a_ctrl_c_is_a_normal_stop(store, tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     err = tmp_path / "err"
     with open(err, "w") as errf:
-        ui = subprocess.Popen([sys.executable, "-m", "flows.cli", "ui", "--port", str(port)],
-                              env=child_env(store["home"]), cwd=ROOT, stdout=subprocess.PIPE, stderr=errf, text=True,
-                              start_new_session=True)
+        ui, port = launch_ui(store["home"], stdout=subprocess.PIPE, stderr=errf)
         try:
             m = URL.match(ui.stdout.readline().strip())
             assert m and m[1] == "newer", err.read_text()  # no --name: the grid launched last
