@@ -348,8 +348,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     # OpenGL_accelerate line, alembic, mlflow, httpx, prefect) stays off stderr
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     logging.getLogger("combou").setLevel(logging.INFO)
-    if os.environ.get("COMBOU_HOME"):  # a home set by hand is checked first, --help and --version included:
-        try:                           # a misconfigured shell is told at once, in one line
+    set_by_hand = bool(os.environ.get("COMBOU_HOME"))
+    if set_by_hand:  # a home set by hand is checked first, --help and --version included:
+        try:         # a misconfigured shell is told at once, in one line
             check_home()
         except CombouError as e:
             print(f"error: {e}", file=sys.stderr)
@@ -365,7 +366,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     else:
         stops = contextlib.nullcontext()
     try:
-        check_home()  # a home that cannot be used: one line, exit 2, for every command
+        if not set_by_hand:  # (checked above when set by hand)
+            check_home()  # a home that cannot be used: one line, exit 2, for every command
         with stops as stop:
             args.stop = stop  # a lifecycle.StopRequest for the commands that checkpoint on a signal
             return int(args.func(args) or 0)
