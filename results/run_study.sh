@@ -55,7 +55,9 @@ Parts of a step (environment variables): GRID_ENVS GRID_VARIANTS GRID_SEEDS (gri
 BASE_VARIANTS BASE_SEEDS (baselines); STARTS_ENVS STARTS_SEEDS (starts); PAR_SEEDS (parity);
 CAND_SEEDS (candidates); CDS_ENVS CDS_SEEDS (cds-top); SWEEP_VARIANTS SWEEP_SEEDS LB_POINTS UQ_POINTS
 (label-budget, u-quality); CROSS_ENVS CROSS_SEEDS CROSS_VARIANTS (crosscheck); BUDGET_VARIANTS
-(budget-walker2d, budget-hopper: e.g. "v2 v3" to bring those two to a milestone first).
+BUDGET_SEEDS BUDGET_EPOCHS (budget-walker2d, budget-hopper: e.g.
+BUDGET_VARIANTS="v2 v3" brings those two to a milestone first; BUDGET_SEEDS="0 1 2" BUDGET_EPOCHS=300
+WORKERS=1 trains three seeds as one batch to epoch 300, and a larger BUDGET_EPOCHS extends them).
 Add --dry-run to a step's `combou grid` line to see what a store lacks without running anything.
 EOF
 }
@@ -231,13 +233,15 @@ do_report() {
 do_budget-walker2d() {
   # The budget profile (pipeline/profiles/budget.toml): the study's data and nets on the paper's
   # 1000-epoch schedule, read at epochs 100, 300 and 1000 of one run.
-  combou grid --envs walker2d --variants ${BUDGET_VARIANTS:-b1 v1 v2 v3} --seeds 0 --profile budget --name budget \
-    --runner process --workers "$WORKERS"
-  budget_report
+  budget_grid walker2d
 }
-do_budget-hopper() {
-  combou grid --envs hopper --variants ${BUDGET_VARIANTS:-b1 v1 v2 v3} --seeds 0 --profile budget --name budget \
-    --runner process --workers "$WORKERS"
+do_budget-hopper() { budget_grid hopper; }
+budget_grid() {  # ENV: BUDGET_VARIANTS x BUDGET_SEEDS to BUDGET_EPOCHS
+  # Seeds of one variant train as one seed batch (run.batch_seeds: the grid's choice, as many seeds a
+  # batch as makes no more batches than WORKERS); each keeps its own key, so a run started in a batch
+  # is extended later alone or in another batch.
+  combou grid --envs "$1" --variants ${BUDGET_VARIANTS:-b1 v1 v2 v3} --seeds ${BUDGET_SEEDS:-0} \
+    --profile budget --name budget --set combo.epochs="${BUDGET_EPOCHS:-1000}" --runner process --workers "$WORKERS"
   budget_report
 }
 do_budget-seed1() {
