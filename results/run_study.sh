@@ -255,17 +255,17 @@ do_budget-b2() {
     --set combo.epochs=300 --runner process --workers "$WORKERS"
   budget_report
 }
-budget_runs() {  # SEED VARIANT...: ENV/VARIANT/SEED on both envs
-  local seed=$1 e v; shift
-  for e in hopper walker2d; do for v in "$@"; do echo "$e/$v/$seed"; done; done
+budget_runs() {  # "SEED..." VARIANT...: ENV/VARIANT/SEED on both envs
+  local seeds=$1 e v s; shift
+  for e in hopper walker2d; do for v in "$@"; do for s in $seeds; do echo "$e/$v/$s"; done; done; done
 }
 do_budget-export() {
   # What resuming needs, without the 1M random data set and the L∪U split (regenerated) and without
-  # the model buffers (refilled on resume): docs/signals.md, "Moving a run to another machine".
+  # the model buffers (refilled on resume): docs/signals.md, "Moving a run to another machine". Every
+  # budget run the steps make, at 1,000 epochs and at 300; one not started is skipped.
   local out="$ROOT/results/budget/state"
-  combou export $(budget_runs 0 b1 v1 v2 v3) "$out" --profile budget
-  combou export $(budget_runs 1 b1 b2 v1 v2 v3) "$out" --profile budget --set combo.epochs=300
-  combou export $(budget_runs 0 b2) "$out" --profile budget --set combo.epochs=300
+  combou export $(budget_runs 0 b1 b2 v1 v2 v3) "$out" --profile budget
+  combou export $(budget_runs "0 1 2" b1 b2 v1 v2 v3) "$out" --profile budget --set combo.epochs=300
 }
 do_budget-import() { combou import "$ROOT/results/budget/state"; }
 do_triplets() {
