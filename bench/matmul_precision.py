@@ -3,7 +3,10 @@
 For every GEMM form the step uses (nn.Linear's addmm, mm, bmm and its `out=` form, baddbmm, the
 critics' in-place transposed baddbmm_, and the hand-written critic pass itself), at the shapes of the
 paper-size critic (2 members, 1024-row chunks, 256 wide): GFLOP/s and the relative error of the
-result against float64, under each oneDNN setting (combou_core/precision.py), on 1 thread.
+result against float64, under each oneDNN setting (combou_core/precision.py), on 1 thread. Beside
+them, the plain GEMMs with operands stored as torch.bfloat16 (bf16 in, bf16 out): what a bf16 product
+costs where oneDNN's float32 `bf16` path keeps fp32 products (AMD Zen 5), and what it loses, as torch's
+CPU GEMMs have no bf16-in, float32-out form (`aten::bmm.dtype` exists for CUDA only).
 
     .venv/bin/python bench/matmul_precision.py [--clock cpu]
 The last line printed is one JSON object.
@@ -43,6 +46,26 @@ def cases():
         "bmm grad-input (g Wᵀ)": (lambda: torch.bmm(gb, wb.transpose(1, 2)), d["gb"] @ d["wb"].transpose(1, 2), f3),
         "baddbmm_ grad-weight (xᵀg, in place)": (lambda: acc.zero_().baddbmm_(xb.transpose(1, 2), gb),
                                                   d["xb"].transpose(1, 2) @ d["gb"], f3),
+    }
+
+
+def bf16_tensor_cases() -> dict:
+    """The plain GEMM cases again with their operands cast to torch.bfloat16 once, outside the timing."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    E, N, H = 2, 1024, 256
+    x, w = torch.randn(N, H, generator=g), torch.randn(H, H, generator=g)
+    xb, wb = torch.randn(E, N, H, generator=g), torch.randn(E, H, H, generator=g)
+    gb = torch.randn(E, N, H, generator=g)
+    b16 = {k: v.bfloat16() for k, v in dict(x=x, w=w, xb=xb, wb=wb, gb=gb).items()}
+    d = {k: v.double() for k, v in dict(x=x, w=w, xb=xb, wb=wb, gb=gb).items()}
+    f2, f3 = 2 * N * H * H, 2 * E * N * H * H
+    return {
+        "mm 1024x256x256": (lambda: torch.mm(b16["x"], b16["w"]), d["x"] @ d["w"], f2),
+        "bmm 2x1024x256x256": (lambda: torch.bmm(b16["xb"], b16["wb"]), d["xb"] @ d["wb"], f3),
+        "bmm grad-input (g Wᵀ)": (lambda: torch.bmm(b16["gb"], b16["wb"].transpose(1, 2)),
+                                  d["gb"] @ d["wb"].transpose(1, 2), f3),
     }
 
 
@@ -99,7 +122,19 @@ def main() -> None:
         h, b = r["highest"], r["bf16"]
         print(f"{name:42} {h['gflops']:9.1f} {h['rel_err']:8.1e} {b['gflops']:9.1f} {b['rel_err']:8.1e} "
               f"{b['gflops'] / h['gflops']:7.2f}x")
-    print(json.dumps({"cpu": cpu, "clock": args.clock, "torch": torch.__version__, "threads": 1, "ops": res}))
+    tensors: dict = {}
+    for name, (fn, ref, flops) in bf16_tensor_cases().items():
+        y = fn()
+        reps = max(3, int(args.min_time / max(benchlib.time_calls(fn, 3), 1e-6)))
+        t = min(benchlib.time_calls(fn, reps) for _ in range(3))
+        tensors[name] = {"gflops": flops / t / 1e9, "rel_err": float((y.double() - ref).norm() / ref.norm()),
+                         "ms": 1e3 * t}
+    print("operands stored as torch.bfloat16 (bf16 in, bf16 out), against the float32 `bf16` setting above:")
+    for name, r in tensors.items():
+        b = res[name]["bf16"]
+        print(f"{name:42} {r['gflops']:9.1f} {r['rel_err']:8.1e}  {r['gflops'] / b['gflops']:5.2f}x the float32 bf16 setting")
+    print(json.dumps({"cpu": cpu, "clock": args.clock, "torch": torch.__version__, "threads": 1, "ops": res,
+                      "bf16_tensors": tensors}))
 
 
 if __name__ == "__main__":
