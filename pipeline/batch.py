@@ -28,7 +28,7 @@ from combou_core import precision
 from combou_core.batched import BatchedCombo
 from combou_core.checkpoint import DivergenceError, rng_state, set_rng_state
 
-from .extend import CHECKPOINT
+from .extend import BATCH_MARK, CHECKPOINT
 from .remote import mirror_from_env
 from .runner import StageResult, _versions, input_artifacts
 from .stages import STAGES, StageCall, StageContext, _hold, _train, combo_trainer, save_combo, stage_precision
@@ -36,9 +36,6 @@ from .stages import STAGES, StageCall, StageContext, _hold, _train, combo_traine
 log = logging.getLogger("combou")
 
 BATCHED_STAGES = ("train_combo",)
-BATCH_MARK = "seed_batch.json"
-"""In a run's scratch directory beside its checkpoint: the run was (last) started by a seed batch,
-whose members' keys it lists."""
 
 
 def batchable(call: StageCall) -> bool:
@@ -108,7 +105,7 @@ def run_seed_batch(calls: Sequence[StageCall], ctxs: Sequence[StageContext],
             art = store.get(c.stage, c.key)
             if art is not None and force[i]:
                 store.discard(c.stage, c.key)
-                store.clear_scratch(c.stage, c.key, keep=(CHECKPOINT,))  # the final state, for a longer run to extend  # a finished run's final state, which would resume it
+                store.clear_scratch(c.stage, c.key, keep=(CHECKPOINT, BATCH_MARK))  # the final state, for a longer run to extend
                 art = None
             if art is None and remote and not force[i]:
                 art = remote.pull(c.stage, c.key)
@@ -190,7 +187,7 @@ def _train_set(calls, ctxs, members: list[int], built, remote, t0: float) -> dic
             with store.writer(c.stage, c.key, manifest) as d:
                 manifest["metrics"] = save_combo(tr, c, d)
                 manifest["seconds"] = time.time() - t0
-            store.clear_scratch(c.stage, c.key, keep=(CHECKPOINT,))  # the final state, for a longer run to extend
+            store.clear_scratch(c.stage, c.key, keep=(CHECKPOINT, BATCH_MARK))  # the final state, for a longer run to extend
             art = store.get(c.stage, c.key)
             assert art is not None
             if remote:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
+import shutil
 from pathlib import Path
 from typing import Optional
 
@@ -30,6 +31,10 @@ log = logging.getLogger("combou")
 CHECKPOINT = "checkpoint.pt"
 """The file in a stage's scratch directory that a training stage resumes from (and, once the stage is
 done, its final state)."""
+BATCH_MARK = "seed_batch.json"
+"""In a run's scratch directory beside its checkpoint: the run was (last) trained by a seed batch, whose
+members' keys it lists (pipeline/batch.py). It stays with a finished run's final state, goes with it
+into an extension and into an export, so that the runs a batch began go on as a batch."""
 SECTION = {"train_combo": "combo", "train_bc": "bc"}
 """The config section that holds `epochs`, per extendable stage."""
 
@@ -91,6 +96,10 @@ def start_from_prefix(store: ArtifactStore, stage: str, config: dict, inputs: di
         history = json.loads(st["history"])
         history[-1] = {k: v for k, v in history[-1].items() if not (k.startswith("eval/") or k == "time/eval_s")}
         st["history"] = json.dumps(history)
+    mark = store.scratch_path(stage, prefix.key) / BATCH_MARK
+    if mark.exists():  # before the checkpoint: a checkpoint without its mark would go on alone
+        scratch.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(mark, scratch / BATCH_MARK)
     atomic_save(st, scratch / CHECKPOINT)
     log.info("%s: extends %s from epoch %d", stage, prefix.key, epoch)
     return epoch

@@ -5,7 +5,8 @@ An export holds, for each run's plan:
 - every stored artifact of the plan up to `max_artifact_mb` (default 20 MB): the expert data set, the
   split of L, the dynamics and reward models, U's labels, a finished run's policy and evaluation;
 - each policy stage's checkpoint (`scratch/<stage>/<key>/checkpoint.pt`: the latest epoch of an
-  unfinished run, the final state of a finished one) without the COMBO model buffer (42 MB at the
+  unfinished run, the final state of a finished one; for a run a seed batch trained, the batch's keys,
+  so that it resumes as a batch there too) without the COMBO model buffer (42 MB at the
   study and budget sizes, 210 MB at the paper's); a run resumed from it refills the buffer with
   `rollout.retain` rounds of its restored policy (`combou_core/combo.py`, `_after_restore`), so it goes
   on from the same parameters, optimizer state and RNG state, but its next batches draw from the
@@ -32,7 +33,7 @@ from typing import Iterable
 from combou_core.checkpoint import atomic_save, safe_load
 from combou_core.errors import CombouError
 
-from .extend import CHECKPOINT
+from .extend import BATCH_MARK, CHECKPOINT
 from .store import MANIFEST, ArtifactStore, file_digest
 
 FORMAT = "combou-export/1"
@@ -114,10 +115,13 @@ def _export_call(store: ArtifactStore, call, out: Path, index: dict, max_artifac
                 st["model_buffer"] = {}  # refilled on resume (module docstring)
             dest = out / "scratch" / call.stage / call.key / CHECKPOINT
             atomic_save(st, dest)
-            index["checkpoints"].append({"stage": call.stage, "key": call.key, "epoch": int(st["epoch"]),
-                                         "model_buffer": bool(st.get("model_buffer")),
-                                         "finished": art is not None, "size": dest.stat().st_size,
-                                         "sha256": file_digest(dest)})
+            entry = {"stage": call.stage, "key": call.key, "epoch": int(st["epoch"]),
+                     "model_buffer": bool(st.get("model_buffer")), "finished": art is not None,
+                     "size": dest.stat().st_size, "sha256": file_digest(dest)}
+            mark = ckpt.parent / BATCH_MARK
+            if mark.exists():  # trained by a seed batch: it resumes (and extends) as one
+                entry["seed_batch"] = json.loads(mark.read_text())
+            index["checkpoints"].append(entry)
 
 
 def read_export(folder: Path) -> dict:
@@ -190,6 +194,9 @@ def import_export(store: ArtifactStore, folder: Path) -> dict[str, list]:
         if mine.exists() and _epoch(mine) >= int(c["epoch"]):
             done["kept"].append(c)
             continue
+        if isinstance(c.get("seed_batch"), list):  # the mark first: a checkpoint without it goes on alone
+            mine.parent.mkdir(parents=True, exist_ok=True)
+            (mine.parent / BATCH_MARK).write_text(json.dumps([str(k) for k in c["seed_batch"]]))
         atomic_save(safe_load(theirs), mine)
         done["checkpoints"].append(c)
     return done

@@ -2,6 +2,7 @@
 trained as one batch, each written under its own key with its solo run's metrics."""
 
 import json
+import logging
 import math
 import shutil
 
@@ -12,6 +13,7 @@ from combou_core.variants import VARIANTS
 from pipeline.batch import BATCH_MARK, run_seed_batch, seed_batches
 from pipeline.config import load_config
 from pipeline.plan import plan_run
+from pipeline.portable import export_runs, import_export
 from pipeline.runner import run_plan
 from pipeline.stages import CHECKPOINT, StageContext, combo_trainer
 from pipeline.store import ArtifactStore
@@ -104,8 +106,9 @@ def test_a_seed_batch_writes_each_run_under_its_own_key_with_its_solo_runs_metri
         assert {"policy.pt", "agent.pt", "history.json"} <= set(art.manifest["files"])
         assert art.manifest["seed_batch"] == [x.key for x in calls]
         _close(json.loads(art.file("history.json").read_text()), want)
-        # scratch keeps only the final state, as run_stage leaves it (for a longer run to extend)
-        assert [p.name for p in store.scratch_path("train_combo", c.key).iterdir()] == [CHECKPOINT]
+        # scratch keeps only the final state, as run_stage leaves it (for a longer run to extend), and
+        # the mark that a batch trained it (so that the longer run is a batch's again)
+        assert sorted(p.name for p in store.scratch_path("train_combo", c.key).iterdir()) == [CHECKPOINT, BATCH_MARK]
     # Run again: every member is found in the store, nothing is trained.
     again = run_seed_batch(calls, [StageContext(store, progress=False)] * 3)
     assert all(r.cached for r in again)
@@ -161,3 +164,42 @@ def test_runs_begun_alone_go_on_alone_unless_asked_and_a_batchs_runs_resume_toge
         assert together == [[c.key for c in calls]] * 3
     else:
         assert together == [[c.key] for c in calls]
+
+
+EXTENDED = ("combo.checkpoint_every=1", "combo.steps_per_epoch=20", "combo.schedule_epochs=4")
+
+
+def _batch_to(home, epochs, caplog=None):
+    """Seeds 0 and 1 of the EXTENDED lineage to `epochs`, as the grid's choice trains them (join_solo
+    False): their calls, and the histories they end with."""
+    store, plans = _calls(home, seeds=(0, 1), overrides=EXTENDED + (f"combo.epochs={epochs}",))
+    calls = [p["train_combo"] for p in plans]
+    caplog and caplog.clear()
+    run_seed_batch(calls, [StageContext(store, progress=False)] * 2, join_solo=False)
+    return store, plans, [json.loads(store.get("train_combo", c.key).file("history.json").read_text()) for c in calls]
+
+
+def test_a_batchs_runs_extend_as_a_batch_also_in_another_home(upstream, tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger="combou")
+    straight = tmp_path / "straight"
+    shutil.copytree(upstream, straight)
+    _, _, want = _batch_to(straight, 4)
+    home = tmp_path / "extended"
+    shutil.copytree(upstream, home)
+    _, short_plans, short = _batch_to(home, 2)
+    store, plans, got = _batch_to(home, 4, caplog)
+    # Both extend their 2-epoch prefix and train on as one batch, ending where the straight batch ends.
+    assert caplog.text.count("extends") == 2 and "2 seeds as one batch" in caplog.text and "from epoch 2" in caplog.text
+    keys = [p["train_combo"].key for p in plans]
+    for k, g, w, s in zip(keys, got, want, short):
+        assert store.get("train_combo", k).manifest["seed_batch"] == keys
+        assert [m["epoch"] for m in g] == [1, 2, 3, 4] and g[:2] == s  # the prefix's epochs, as they were
+        _close(g, w)
+    # Exported and imported into an empty home, the 2-epoch runs extend there as one batch too.
+    index = export_runs(store, short_plans, tmp_path / "export")
+    assert [c["seed_batch"] for c in index["checkpoints"]] == [[c["key"] for c in index["checkpoints"]]] * 2
+    moved = tmp_path / "moved"
+    import_export(ArtifactStore(moved), tmp_path / "export")
+    store, plans, got = _batch_to(moved, 4, caplog)
+    assert "2 seeds as one batch" in caplog.text and "from epoch 2" in caplog.text
+    assert [store.get("train_combo", p["train_combo"].key).manifest["seed_batch"] for p in plans] == [keys] * 2
