@@ -262,10 +262,11 @@ budget_runs() {  # "SEED..." VARIANT...: ENV/VARIANT/SEED on both envs
 do_budget-export() {
   # What resuming needs, without the 1M random data set and the L∪U split (regenerated) and without
   # the model buffers (refilled on resume): docs/signals.md, "Moving a run to another machine". Every
-  # budget run the steps make, at 1,000 epochs and at 300; one not started is skipped.
-  local out="$ROOT/results/budget/state"
-  combou export $(budget_runs 0 b1 b2 v1 v2 v3) "$out" --profile budget
-  combou export $(budget_runs "0 1 2" b1 b2 v1 v2 v3) "$out" --profile budget --set combo.epochs=300
+  # budget run of seeds 0-2 at 1,000, 300 and 100 epochs (BUDGET_EPOCHS); one not started is skipped.
+  local out="$ROOT/results/budget/state" e
+  for e in 1000 300 100; do
+    combou export $(budget_runs "0 1 2" b1 b2 v1 v2 v3) "$out" --profile budget --set combo.epochs=$e
+  done
 }
 do_budget-import() { combou import "$ROOT/results/budget/state"; }
 do_triplets() {
