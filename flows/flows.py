@@ -26,8 +26,10 @@ configure_environment()
 with contextlib.suppress(OSError):  # Prefect makes its home on import, but not a missing COMBOU_HOME above it
     os.makedirs(os.environ["PREFECT_HOME"], exist_ok=True)
 
-from prefect import allow_failure, flow, task  # noqa: E402
+from prefect import flow, task  # noqa: E402
 from prefect.cache_policies import CacheKeyFnPolicy  # noqa: E402
+from prefect.futures import PrefectFuture  # noqa: E402
+from prefect.states import Completed  # noqa: E402
 
 from combou_core.envs import short_name  # noqa: E402
 from combou_core.errors import CombouError  # noqa: E402
@@ -117,6 +119,41 @@ def _run_batch(call: StageCall, settings: dict, ctx: StageContext):
     if isinstance(results[0], BaseException):
         raise results[0]
     return results[0]
+
+
+class _Ended(PrefectFuture):
+    """Another task's future, seen as completed once that task has ended, however it ended: what a seed
+    batch's follower waits for, so that it runs after its leader also when the leader's own run failed
+    (the follower's run may have finished in the batch, or resumes alone). Prefect's `allow_failure`
+    says this to the local runner only: the process runner hashes its wait list and hands its workers
+    the upstream states, not the futures."""
+
+    def __init__(self, future: PrefectFuture):
+        self._future = future
+        self._final_state = None
+
+    @property
+    def task_run_id(self):
+        return self._future.task_run_id
+
+    @property
+    def state(self):
+        state = self._future.state
+        if state.is_final() and not state.is_completed():
+            # with data: a completed state without any reads as a lost result (MissingResult)
+            return Completed(message=f"upstream task ended {state.name}", data=state.name)
+        return state
+
+    def wait(self, timeout: Optional[float] = None) -> None:
+        self._future.wait(timeout)
+        if self._future.state.is_final():
+            self._final_state = self.state
+
+    def result(self, timeout: Optional[float] = None, raise_on_failure: bool = True) -> None:
+        self.wait(timeout)
+
+    def add_done_callback(self, fn) -> None:
+        self._future.add_done_callback(lambda _: fn(self))
 
 
 def _task_for(call: StageCall, home: str):
@@ -298,7 +335,7 @@ def grid_flow(cfg_dict: dict, runs: list, name: str, force_keys: list[str], prog
             settings["batch_join_solo"] = cfg.run.batch_seeds is not None
         elif c.key in leader_of:
             submit(leader_of[c.key], run_of[leader_of[c.key].key])
-            wait.append(allow_failure(futures[leader_of[c.key].key]))
+            wait.append(_Ended(futures[leader_of[c.key].key]))
         futures[c.key] = _task_for(c, home).submit(c, settings, wait_for=wait)
         calls_by_key[c.key] = c
 

@@ -92,3 +92,22 @@ def test_a_run_that_fails_in_its_batch_fails_alone_and_the_others_finish(smoke_c
     # The follower's task ran after the failed leader and found its artifact, made by the batch.
     follower = [s for s in out.stages if s["stage"] == "train_combo" and s.get("how") == "cached"]
     assert len(follower) == 1 and "s1" in follower[0]["label"]
+
+
+def test_a_seed_batch_grid_finishes_under_the_process_runner(smoke_cfg):
+    # The process runner hands its spawned workers the upstream tasks' states, not their futures: the
+    # follower's wait on its leader must not depend on Prefect's allow_failure, which only the local
+    # runner honours (and which the process runner cannot even hash).
+    from flows.flows import grid
+    from pipeline.store import ArtifactStore
+
+    cfg = smoke_cfg.replace(run=smoke_cfg.run.replace(batch_seeds=2),
+                            combo=smoke_cfg.combo.replace(steps_per_epoch=smoke_cfg.combo.steps_per_epoch + 11))
+    out = grid(cfg, ["Hopper-v5"], ["b1"], [0, 1], name="t-seed-batch-process", progress=False,
+               runner="process", workers=1)
+    assert [r.status for r in out.runs] == ["FINISHED", "FINISHED"], [r.error for r in out.runs]
+    combo = [s for s in out.stages if s["stage"] == "train_combo"]
+    assert sorted(s["how"] for s in combo) == ["cached", "computed"]  # the leader trained both
+    store = ArtifactStore()
+    keys = sorted(s["key"] for s in combo)
+    assert [sorted(store.get("train_combo", k).manifest["seed_batch"]) for k in keys] == [keys, keys]
