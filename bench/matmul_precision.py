@@ -24,8 +24,9 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 
-def cases():
-    """name -> (fn returning the float32 result, its float64 reference, FLOPs)."""
+def cases(operands=None):
+    """name -> (fn returning the float32 result, its float64 reference, FLOPs). `operands` casts the
+    inputs once, outside the timing (e.g. to torch.bfloat16), the references staying float64."""
     import torch
     from torch.nn import functional as F
 
@@ -34,8 +35,10 @@ def cases():
     x, w, b = torch.randn(N, H, generator=g), torch.randn(H, H, generator=g), torch.randn(H, generator=g)
     xb, wb, bb = torch.randn(E, N, H, generator=g), torch.randn(E, H, H, generator=g), torch.randn(E, 1, H, generator=g)
     gb = torch.randn(E, N, H, generator=g)
-    out, acc = torch.empty(E, N, H), torch.zeros(E, H, H)
     d = {k: v.double() for k, v in dict(x=x, w=w, b=b, xb=xb, wb=wb, bb=bb, gb=gb).items()}
+    if operands is not None:
+        x, w, b, xb, wb, bb, gb = (t.to(operands) for t in (x, w, b, xb, wb, bb, gb))
+    out, acc = torch.empty_like(xb), torch.zeros_like(wb)
     f2, f3 = 2 * N * H * H, 2 * E * N * H * H
     return {
         "mm 1024x256x256": (lambda: torch.mm(x, w), d["x"] @ d["w"], f2),
@@ -49,24 +52,19 @@ def cases():
     }
 
 
-def bf16_tensor_cases() -> dict:
-    """The plain GEMM cases again with their operands cast to torch.bfloat16 once, outside the timing."""
-    import torch
+# The plain products, measured again with bf16 operands (bf16 in, bf16 out).
+BF16_TENSOR_CASES = ("mm 1024x256x256", "bmm 2x1024x256x256", "bmm grad-input (g Wᵀ)")
 
-    g = torch.Generator().manual_seed(0)
-    E, N, H = 2, 1024, 256
-    x, w = torch.randn(N, H, generator=g), torch.randn(H, H, generator=g)
-    xb, wb = torch.randn(E, N, H, generator=g), torch.randn(E, H, H, generator=g)
-    gb = torch.randn(E, N, H, generator=g)
-    b16 = {k: v.bfloat16() for k, v in dict(x=x, w=w, xb=xb, wb=wb, gb=gb).items()}
-    d = {k: v.double() for k, v in dict(x=x, w=w, xb=xb, wb=wb, gb=gb).items()}
-    f2, f3 = 2 * N * H * H, 2 * E * N * H * H
-    return {
-        "mm 1024x256x256": (lambda: torch.mm(b16["x"], b16["w"]), d["x"] @ d["w"], f2),
-        "bmm 2x1024x256x256": (lambda: torch.bmm(b16["xb"], b16["wb"]), d["xb"] @ d["wb"], f3),
-        "bmm grad-input (g Wᵀ)": (lambda: torch.bmm(b16["gb"], b16["wb"].transpose(1, 2)),
-                                  d["gb"] @ d["wb"].transpose(1, 2), f3),
-    }
+
+def measure(fn, ref, flops: float, min_time: float) -> dict:
+    """GFLOP/s (best of 3 timings of ~`min_time` s each), relative error against `ref`, ms a call."""
+    import benchlib
+
+    y = fn()
+    reps = max(3, int(min_time / max(benchlib.time_calls(fn, 3), 1e-6)))
+    t = min(benchlib.time_calls(fn, reps) for _ in range(3))
+    err = float((y.double() - ref).norm() / ref.norm())
+    return {"gflops": flops / t / 1e9, "rel_err": err, "ms": 1e3 * t}
 
 
 def critic_case():
@@ -110,11 +108,7 @@ def main() -> None:
     for prec in ("highest", "bf16"):
         with matmul_precision(prec):
             for name, (fn, ref, flops) in all_cases.items():
-                y = fn()
-                reps = max(3, int(args.min_time / max(benchlib.time_calls(fn, 3), 1e-6)))
-                t = min(benchlib.time_calls(fn, reps) for _ in range(3))
-                err = float((y.double() - ref).norm() / ref.norm())
-                res.setdefault(name, {})[prec] = {"gflops": flops / t / 1e9, "rel_err": err, "ms": 1e3 * t}
+                res.setdefault(name, {})[prec] = measure(fn, ref, flops, args.min_time)
     print(f"1 thread, {args.clock} clock, torch {torch.__version__}, CPU {cpu['model']} (AMX {cpu['amx']}); "
           f"bf16 = torch.backends.mkldnn.matmul.fp32_precision 'bf16'")
     print(f"{'GEMM':42} {'fp32 GF/s':>9} {'rel err':>8} {'bf16 GF/s':>9} {'rel err':>8} {'speed-up':>8}")
@@ -122,13 +116,8 @@ def main() -> None:
         h, b = r["highest"], r["bf16"]
         print(f"{name:42} {h['gflops']:9.1f} {h['rel_err']:8.1e} {b['gflops']:9.1f} {b['rel_err']:8.1e} "
               f"{b['gflops'] / h['gflops']:7.2f}x")
-    tensors: dict = {}
-    for name, (fn, ref, flops) in bf16_tensor_cases().items():
-        y = fn()
-        reps = max(3, int(args.min_time / max(benchlib.time_calls(fn, 3), 1e-6)))
-        t = min(benchlib.time_calls(fn, reps) for _ in range(3))
-        tensors[name] = {"gflops": flops / t / 1e9, "rel_err": float((y.double() - ref).norm() / ref.norm()),
-                         "ms": 1e3 * t}
+    bf16_operands = cases(torch.bfloat16)
+    tensors = {name: measure(*bf16_operands[name], args.min_time) for name in BF16_TENSOR_CASES}
     print("operands stored as torch.bfloat16 (bf16 in, bf16 out), against the float32 `bf16` setting above:")
     for name, r in tensors.items():
         b = res[name]["bf16"]
