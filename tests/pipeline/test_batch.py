@@ -174,7 +174,8 @@ def _batch_to(home, epochs, caplog=None):
     False): their calls, and the histories they end with."""
     store, plans = _calls(home, seeds=(0, 1), overrides=EXTENDED + (f"combo.epochs={epochs}",))
     calls = [p["train_combo"] for p in plans]
-    caplog and caplog.clear()
+    if caplog is not None:
+        caplog.clear()
     run_seed_batch(calls, [StageContext(store, progress=False)] * 2, join_solo=False)
     return store, plans, [json.loads(store.get("train_combo", c.key).file("history.json").read_text()) for c in calls]
 
