@@ -238,8 +238,8 @@ do_budget-walker2d() {
 do_budget-hopper() { budget_grid hopper; }
 budget_grid() {  # ENV: BUDGET_VARIANTS x BUDGET_SEEDS to BUDGET_EPOCHS
   # Seeds of one variant train as one seed batch (run.batch_seeds: the grid's choice, as many seeds a
-  # batch as makes no more batches than WORKERS); each keeps its own key, so a run started in a batch
-  # is extended later alone or in another batch.
+  # batch as makes no more batches than WORKERS); each keeps its own key, and a larger BUDGET_EPOCHS
+  # extends a batch's runs as one batch again.
   combou grid --envs "$1" --variants ${BUDGET_VARIANTS:-b1 v1 v2 v3} --seeds ${BUDGET_SEEDS:-0} \
     --profile budget --name budget --set combo.epochs="${BUDGET_EPOCHS:-1000}" --runner process --workers "$WORKERS"
   budget_report
