@@ -36,6 +36,7 @@ STEPS=(
   "budget-hopper|hopper b1 v1 v2 v3 seed 0, --profile budget --name budget (1000 epochs); report at epochs 100 300 1000"
   "budget-seed1|seed 1 of b1 b2 v1 v2 v3 on both envs, --profile budget --name budget --set combo.epochs=300"
   "budget-b2|b2 seed 0 on both envs, --profile budget --name budget --set combo.epochs=300"
+  "budget-width|walker2d b1 v2 seed 0 with the paper profile's nets (256x256x256, 10 actions), --profile budget --name budget-width, to 300 epochs"
   "budget-export|the budget runs' artifacts and checkpoints into results/budget/state (commit it to move the study)"
   "budget-import|results/budget/state into COMBOU_HOME's store: a fresh machine resumes the budget runs from it"
   "triplets|hopper and walker2d b1 seeds 0-1, --profile study --name study-triplets --set combo.conservative_form=triplets"
@@ -254,6 +255,15 @@ do_budget-b2() {
   combou grid --envs hopper walker2d --variants b2 --seeds 0 --profile budget --name budget \
     --set combo.epochs=300 --runner process --workers "$WORKERS"
   budget_report
+}
+do_budget-width() {
+  # Width apart from budget: the budget profile with the paper profile's actor, critic and number of
+  # sampled actions, beside the 128x128 runs' 300k milestone (results/budget).
+  local wide='[256,256,256]'
+  combou grid --envs walker2d --variants b1 v2 --seeds 0 --profile budget --name budget-width \
+    --set combo.sac.actor_hidden=$wide --set combo.sac.critic_hidden=$wide --set combo.num_repeat=10 \
+    --set combo.epochs="${BUDGET_EPOCHS:-300}" --runner process --workers "$WORKERS"
+  combou report --name budget-width --out "$ROOT/results/budget-width" --at-epochs 100 300
 }
 budget_runs() {  # "SEED..." VARIANT...: ENV/VARIANT/SEED on both envs
   local seeds=$1 e v s; shift
