@@ -292,7 +292,12 @@ do_bf16-walker2d() {
   report study-bf16-walker2d study-bf16-walker2d
 }
 
-for what in "$@"; do
-  echo "== run_study.sh $what ($(date -u '+%Y-%m-%d %H:%M UTC'), code ${head:0:12}, COMBOU_HOME=$COMBOU_HOME)"
-  "do_$what"
-done
+# Bash reads a script as it runs it: one braced block, read whole before it starts, that exits at its
+# end keeps an edit of this file (a commit, a pull) made while a step runs from running as more lines.
+{
+  for what in "$@"; do
+    echo "== run_study.sh $what ($(date -u '+%Y-%m-%d %H:%M UTC'), code ${head:0:12}, COMBOU_HOME=$COMBOU_HOME)"
+    "do_$what"
+  done
+  exit
+}
