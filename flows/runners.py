@@ -55,6 +55,31 @@ def thread_env(threads: int) -> dict[str, str]:
     return {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "OPENBLAS_NUM_THREADS": str(threads)}
 
 
+def _process_pool_runner_class():
+    from prefect.task_runners import ProcessPoolTaskRunner
+
+    class ProcessPoolRunner(ProcessPoolTaskRunner):
+        """Prefect's process pool, with a thread per task to wait for its upstream tasks. Prefect waits in
+        a thread pool as wide as the process pool, so tasks that wait on a long one (an evaluation on
+        its COMBO run, a seed batch's follower on its leader) held every thread and the next runs'
+        stages queued behind them with worker processes idle: a grid of two seed batches on two
+        workers trained one batch at a time. Waiting costs a thread, not a process."""
+
+        WAITING_THREADS = 256
+
+        def __enter__(self):
+            super().__enter__()
+            narrow = getattr(self, "_resolver_executor", None)
+            if narrow is not None:  # Prefect 3.9: ThreadPoolExecutor(max_workers=max_workers)
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._resolver_executor = ThreadPoolExecutor(max_workers=self.WAITING_THREADS)
+                narrow.shutdown(wait=False)
+            return self
+
+    return ProcessPoolRunner
+
+
 def make_task_runner(kind: str, workers: int = 1, address: Optional[str] = None, threads: int = 1,
                      device: str = "cpu"):
     if kind not in RUNNERS:
@@ -77,13 +102,11 @@ def make_task_runner(kind: str, workers: int = 1, address: Optional[str] = None,
 
         return ThreadPoolTaskRunner(max_workers=workers)
     if kind == "process":
-        from prefect.task_runners import ProcessPoolTaskRunner
-
         from .lifecycle import worker_init
 
         # Each worker ignores SIGINT (the launcher stops it) and exits once the launcher is gone, even
         # killed by SIGKILL (flows/lifecycle.py).
-        return ProcessPoolTaskRunner(max_workers=workers, initializer=worker_init, initargs=(os.getpid(),))
+        return _process_pool_runner_class()(max_workers=workers, initializer=worker_init, initargs=(os.getpid(),))
     if kind == "dask":
         cls = dask_runner_class()
         logging.getLogger("distributed").setLevel(logging.WARNING)  # the cluster's start/stop chatter

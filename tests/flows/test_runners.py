@@ -245,3 +245,31 @@ def test_dask_scheduler_receives_the_gpu_annotation():
             time.sleep(0.2)
         assert state == ({"GPU": 1}, "no-worker")  # no worker has a GPU: it waits, it does not run
         fut.cancel()
+
+
+def _stamp(seconds: float) -> tuple[float, float]:
+    import time
+
+    start = time.time()
+    time.sleep(seconds)
+    return start, time.time()
+
+
+def test_tasks_that_wait_do_not_hold_back_a_free_worker():
+    # Two tasks wait on a long one; a task submitted after them needs nothing. Prefect's process pool
+    # waited in as many threads as it has workers, so the free task queued until the long one ended
+    # (a seed batch's follower and its leader's evaluation kept a grid's other batch from starting).
+    from prefect import flow, task
+
+    long_task, waiter, free = (task(_stamp, name=n) for n in ("long", "waiter", "free"))
+
+    @flow(task_runner=make_task_runner("process", 2))
+    def waits():
+        first = long_task.submit(4.0)
+        waiting = [waiter.submit(0.0, wait_for=[first]) for _ in range(2)]
+        other = free.submit(0.0)
+        return first.result(), other.result(), [w.result() for w in waiting]
+
+    (_, long_end), (free_start, _), waited = waits()
+    assert free_start < long_end, "the task that needs nothing waited for the long one"
+    assert all(start >= long_end for start, _ in waited)
