@@ -261,7 +261,7 @@ do_budget-width() {
   # sampled actions, beside the 128x128 runs' 300k milestone (results/budget).
   local wide='[256,256,256]'
   combou grid --envs walker2d --variants b1 v2 --seeds 0 --profile budget --name budget-width \
-    --set combo.sac.actor_hidden=$wide --set combo.sac.critic_hidden=$wide --set combo.num_repeat=10 \
+    --set combo.sac.actor_hidden="$wide" --set combo.sac.critic_hidden="$wide" --set combo.num_repeat=10 \
     --set combo.epochs="${BUDGET_EPOCHS:-300}" --runner process --workers "$WORKERS"
   combou report --name budget-width --out "$ROOT/results/budget-width" --at-epochs 100 300
 }
